@@ -1,0 +1,25 @@
+"""The ``topmos`` command line. Each module below registers its commands on :data:`app`."""
+
+from __future__ import annotations
+
+import typer
+
+from topmos import __version__
+from topmos.cli.app import app
+
+
+@app.command()
+def version() -> None:
+    """Print the topmos version and the sparse-convolution engines available."""
+    import importlib.util
+
+    typer.echo(f"topmos {__version__}")
+    typer.echo(f"spconv available: {importlib.util.find_spec('spconv') is not None}")
+
+
+def main() -> None:
+    app()
+
+
+# Command modules (import order = order in --help).
+from topmos.cli import simulate as _simulate  # noqa: E402,F401
