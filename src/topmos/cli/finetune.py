@@ -1,0 +1,5 @@
+"""`topmos` commands: finetune."""
+
+from __future__ import annotations
+
+from topmos.cli.app import app  # noqa: F401
