@@ -1,0 +1,634 @@
+"""The paper's MOS metrics (Sec. 4): Recall_obj, IoU_w/o, and the conventional IoU.
+
+All metrics are accumulated over a whole split with :class:`MOSMetrics` (pooled counts, never a
+mean of per-scan IoUs) and reported by :class:`MOSReport`. Label conventions (as everywhere in
+topmos): ``mos`` is 0 static, 1 moving, -1 unknown; unknown points are ignored by every metric.
+
+Definitions (sums run over all scans of the split)
+--------------------------------------------------
+Point sets:
+
+* ``L``   = points with a known label (``mos != -1``),
+* ``E``   = ego points (``ego_mask``; empty when a dataset has none, e.g. SemanticKITTI),
+* ``G``   = ground-truth moving points (``mos == 1``), ``P`` = points predicted moving.
+
+Point-level counts on a set ``S``: ``TP = |S∩G∩P|``, ``FP = |S∩P \\ G|``, ``FN = |S∩G \\ P|``,
+``TN = |S \\ (G∪P)|``; ``IoU = TP / (TP + FP + FN)`` (NaN when the denominator is 0).
+
+* ``IoU_w/o`` uses ``S = L \\ E``: moving IoU without ego points (the paper's main IoU).
+* ``IoU``     uses ``S = L``: the conventional moving IoU, ego points included. Without ego points
+  (``ego_mask`` None) both are equal; SemanticKITTI labels ego returns unlabeled, so there too.
+
+Object recall (one object = one ground-truth moving object in one scan):
+
+* the counted points of object ``i`` are ``O_i = {p : object_index[p] == i} ∩ G ∩ L \\ E``, i.e.
+  its points that are ground-truth moving, labelled, and not ego. Unknown points are ignored (as in
+  the IoU) and an ego point is never part of an object. Points of a box that are not moving in the
+  ground truth (e.g. ground inside a box) can be neither TP nor FN, so they do not count either.
+* ``TP_i = |O_i ∩ P|``, ``FN_i = |O_i \\ P|``; objects with ``|O_i| = 0`` are skipped.
+* ``Recall_obj = (1/m) Σ_i TP_i / (TP_i + FN_i)`` over the ``m`` objects with ``|O_i| > 0``.
+* ``Recall_obj[g]`` is the same mean over the objects of class group ``g`` (vehicle, cycle, human);
+  ``Recall_obj[size bin]`` over objects whose size ``|O_i|`` (points) lies in that bin.
+
+Moving points outside every object still count for both IoUs (reported as
+``unassigned_moving_points``).
+
+:func:`kitti_mos_iou` reproduces the semantic-kitti-api ``evaluate_mos.py`` computation from raw
+``.label`` arrays; :func:`kitti_labels_to_mos` maps such arrays onto the convention above, under
+which ``MOSMetrics(...).compute().iou`` equals the api's ``iou_moving`` (see docs/metrics.md).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+import numpy as np
+
+from topmos.data.classes import CLASS_GROUP, GROUPS, MOS_MOVING, MOS_STATIC, MOS_UNKNOWN
+from topmos.data.scan import Scan
+
+#: default lower edges of the object-size bins (points per object): [1,10) [10,50) [50,200) [200,∞)
+SIZE_BINS: tuple[int, ...] = (1, 10, 50, 200)
+
+
+def _ratio(num: int | float, den: int | float) -> float:
+    return float(num) / float(den) if den > 0 else math.nan
+
+
+def _json_float(x: float) -> float | None:
+    return None if math.isnan(x) else float(x)
+
+
+@dataclass(frozen=True)
+class Confusion:
+    """Pooled point counts of the binary moving-vs-static decision on one point set."""
+
+    tp: int = 0
+    fp: int = 0
+    fn: int = 0
+    tn: int = 0
+
+    @property
+    def iou(self) -> float:
+        """Moving IoU = TP / (TP + FP + FN); NaN when there is no moving GT and no prediction."""
+        return _ratio(self.tp, self.tp + self.fp + self.fn)
+
+    @property
+    def precision(self) -> float:
+        """TP / (TP + FP)."""
+        return _ratio(self.tp, self.tp + self.fp)
+
+    @property
+    def recall(self) -> float:
+        """Point-level recall TP / (TP + FN) (pooled, so large objects dominate it)."""
+        return _ratio(self.tp, self.tp + self.fn)
+
+    @property
+    def total(self) -> int:
+        return self.tp + self.fp + self.fn + self.tn
+
+    def __add__(self, other: Confusion) -> Confusion:
+        return Confusion(
+            self.tp + other.tp, self.fp + other.fp, self.fn + other.fn, self.tn + other.tn
+        )
+
+    @staticmethod
+    def from_masks(pred: np.ndarray, gt: np.ndarray) -> Confusion:
+        """Counts from (N,) bool predicted-moving and ground-truth-moving masks of one point set."""
+        tp = int(np.count_nonzero(pred & gt))
+        fp = int(np.count_nonzero(pred)) - tp
+        fn = int(np.count_nonzero(gt)) - tp
+        return Confusion(tp, fp, fn, int(len(gt)) - tp - fp - fn)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "tp": self.tp,
+            "fp": self.fp,
+            "fn": self.fn,
+            "tn": self.tn,
+            "iou": _json_float(self.iou),
+            "precision": _json_float(self.precision),
+            "recall": _json_float(self.recall),
+        }
+
+
+def size_bin_labels(edges: Iterable[int]) -> list[str]:
+    """Names of the size bins with lower edges ``edges``: (1, 10, 50) -> ['1-9', '10-49', '50+']."""
+    e = list(edges)
+    out = [f"{a}-{b - 1}" for a, b in zip(e[:-1], e[1:], strict=True)]
+    return out + [f"{e[-1]}+"]
+
+
+@dataclass
+class MOSReport:
+    """All numbers of one evaluation (fractions in [0, 1]; NaN where undefined).
+
+    recall_obj: mean per-object recall (see module docstring).
+    recall_obj_by_group / objects_by_group: per class group (vehicle, cycle, human).
+    recall_obj_by_size / objects_by_size: per object-size bin (points per object, ``size_bins``).
+    iou_wo / confusion_wo: moving IoU and counts excluding ego points and unknown labels.
+    iou / confusion: conventional moving IoU and counts including ego points (unknown excluded).
+    num_objects: objects with at least one counted point; skipped_objects: objects that appeared in
+    ``object_index`` but had no counted point (all unknown / ego / not moving in the GT).
+    object_tp / object_points: summed TP_i and |O_i| over all objects.
+    unassigned_moving_points: GT moving points (not ego) outside every object.
+    """
+
+    recall_obj: float
+    recall_obj_by_group: dict[str, float]
+    objects_by_group: dict[str, int]
+    recall_obj_by_size: dict[str, float]
+    objects_by_size: dict[str, int]
+    size_bins: tuple[int, ...]
+    num_objects: int
+    skipped_objects: int
+    object_tp: int
+    object_points: int
+    iou_wo: float
+    iou: float
+    confusion_wo: Confusion
+    confusion: Confusion
+    num_scans: int
+    num_points: int
+    unknown_points: int
+    ego_points: int
+    unassigned_moving_points: int
+    extras: dict[str, Any] = field(default_factory=dict)
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dict (NaN -> None)."""
+        return {
+            "recall_obj": _json_float(self.recall_obj),
+            "iou_wo": _json_float(self.iou_wo),
+            "iou": _json_float(self.iou),
+            "recall_obj_by_group": {k: _json_float(v) for k, v in self.recall_obj_by_group.items()},
+            "objects_by_group": dict(self.objects_by_group),
+            "recall_obj_by_size": {k: _json_float(v) for k, v in self.recall_obj_by_size.items()},
+            "objects_by_size": dict(self.objects_by_size),
+            "size_bins": list(self.size_bins),
+            "num_objects": self.num_objects,
+            "skipped_objects": self.skipped_objects,
+            "object_tp": self.object_tp,
+            "object_points": self.object_points,
+            "confusion_wo": self.confusion_wo.to_dict(),
+            "confusion": self.confusion.to_dict(),
+            "num_scans": self.num_scans,
+            "num_points": self.num_points,
+            "unknown_points": self.unknown_points,
+            "ego_points": self.ego_points,
+            "unassigned_moving_points": self.unassigned_moving_points,
+            **({"extras": self.extras} if self.extras else {}),
+        }
+
+    def table(self, title: str = "MOS evaluation") -> Any:
+        """A :class:`rich.table.Table` (metric, value in %, objects / counts)."""
+        from rich.table import Table
+
+        def pct(x: float) -> str:
+            return "-" if math.isnan(x) else f"{100.0 * x:.2f}"
+
+        def counts(c: Confusion) -> str:
+            return f"TP {c.tp}  FP {c.fp}  FN {c.fn}  TN {c.tn}"
+
+        t = Table(title=title)
+        t.add_column("metric")
+        t.add_column("value [%]", justify="right")
+        t.add_column("support", justify="right")
+        t.add_row("Recall_obj", pct(self.recall_obj), f"{self.num_objects} objects")
+        for g, v in self.recall_obj_by_group.items():
+            t.add_row(f"  Recall_obj {g}", pct(v), f"{self.objects_by_group[g]} objects")
+        for b, v in self.recall_obj_by_size.items():
+            t.add_row(f"  Recall_obj {b} pts", pct(v), f"{self.objects_by_size[b]} objects")
+        t.add_row("IoU_w/o", pct(self.iou_wo), counts(self.confusion_wo))
+        t.add_row("IoU (with ego)", pct(self.iou), counts(self.confusion))
+        return t
+
+    def __str__(self) -> str:
+        import io
+
+        from rich.console import Console
+
+        buf = io.StringIO()
+        Console(file=buf, width=110, color_system=None).print(self.table())
+        return buf.getvalue()
+
+
+def _as_1d(name: str, a: np.ndarray | None, n: int | None, where: str) -> np.ndarray | None:
+    if a is None:
+        return None
+    a = np.asarray(a)
+    if a.ndim != 1:
+        raise ValueError(f"{where}{name} must be 1-D (N,), got shape {a.shape}")
+    if n is not None and len(a) != n:
+        raise ValueError(f"{where}{name} has {len(a)} entries, expected {n}")
+    return a
+
+
+def _as_bool_mask(name: str, a: np.ndarray, where: str) -> np.ndarray:
+    if a.dtype == np.bool_:
+        return a
+    if not np.issubdtype(a.dtype, np.integer):
+        raise ValueError(f"{where}{name} must be bool (or 0/1 integers), got dtype {a.dtype}")
+    if a.size and (a.min() < 0 or a.max() > 1):
+        raise ValueError(
+            f"{where}{name} must hold only 0/1, found values in [{a.min()}, {a.max()}]"
+        )
+    return a.astype(bool)
+
+
+class MOSMetrics:
+    """Accumulator of Recall_obj, IoU_w/o and IoU over a split (formulas in the module docstring).
+
+    ``update`` once per scan (or per batch of scans: object ids are per ``update`` call, so two
+    scans in one call must not share ids); ``compute`` any time; ``merge`` combines accumulators.
+    """
+
+    def __init__(self, size_bins: Iterable[int] = SIZE_BINS) -> None:
+        bins = tuple(int(b) for b in size_bins)
+        if not bins or bins[0] < 1 or any(b >= c for b, c in zip(bins[:-1], bins[1:], strict=True)):
+            raise ValueError(f"size_bins must be increasing lower edges >= 1, got {bins}")
+        self.size_bins = bins
+        self.reset()
+
+    def reset(self) -> None:
+        self._conf_wo = Confusion()
+        self._conf = Confusion()
+        self._num_scans = 0
+        self._num_points = 0
+        self._unknown = 0
+        self._ego = 0
+        self._unassigned = 0
+        self._skipped = 0
+        # per-object records, one array per update call
+        self._obj_points: list[np.ndarray] = []
+        self._obj_tp: list[np.ndarray] = []
+        self._obj_group: list[np.ndarray] = []
+        self._obj_id: list[np.ndarray] = []
+        self._obj_scan: list[np.ndarray] = []
+
+    def update(
+        self,
+        pred_moving: np.ndarray,
+        mos: np.ndarray,
+        ego_mask: np.ndarray | None = None,
+        object_index: np.ndarray | None = None,
+        object_groups: Mapping[int, str | None] | None = None,
+        name: str = "",
+    ) -> None:
+        """Add one scan.
+
+        pred_moving: (N,) bool, predicted moving (False also for points never predicted).
+        mos: (N,) int, ground truth: 0 static, 1 moving, -1 unknown (ignored).
+        ego_mask: (N,) bool, True for ego-vehicle points, or None (no ego points).
+        object_index: (N,) int64, -1 outside every moving object, else the id (>= 0) of the
+            ground-truth moving object the point belongs to in this scan; None: no objects.
+        object_groups: object id -> "vehicle" | "cycle" | "human" | None; must cover every id in
+            ``object_index`` when given. None: no per-group breakdown.
+        name: scan identifier used in error messages.
+        """
+        where = f"{name}: " if name else ""
+        mos = _as_1d("mos", mos, None, where)
+        assert mos is not None
+        n = len(mos)
+        pred = _as_bool_mask("pred_moving", _as_1d("pred_moving", pred_moving, n, where), where)
+        if not np.issubdtype(mos.dtype, np.integer):
+            raise ValueError(f"{where}mos must be integer labels (0/1/-1), got dtype {mos.dtype}")
+        bad = (mos != MOS_STATIC) & (mos != MOS_MOVING) & (mos != MOS_UNKNOWN)
+        if bad.any():
+            raise ValueError(
+                f"{where}mos may only hold 0 (static), 1 (moving), -1 (unknown); found "
+                f"{np.unique(mos[bad])[:10].tolist()}"
+            )
+        ego = _as_1d("ego_mask", ego_mask, n, where)
+        ego = np.zeros(n, bool) if ego is None else _as_bool_mask("ego_mask", ego, where)
+        obj = _as_1d("object_index", object_index, n, where)
+        if obj is not None:
+            if not np.issubdtype(obj.dtype, np.integer):
+                raise ValueError(f"{where}object_index must be integer, got dtype {obj.dtype}")
+            if obj.size and obj.min() < -1:
+                raise ValueError(f"{where}object_index must be -1 or an id >= 0, found {obj.min()}")
+
+        labelled = mos != MOS_UNKNOWN
+        gt = mos == MOS_MOVING
+        keep_wo = labelled & ~ego
+        self._conf = self._conf + Confusion.from_masks(pred[labelled], gt[labelled])
+        self._conf_wo = self._conf_wo + Confusion.from_masks(pred[keep_wo], gt[keep_wo])
+        self._num_points += n
+        self._unknown += int(np.count_nonzero(~labelled))
+        self._ego += int(np.count_nonzero(ego))
+
+        counted = gt & ~ego  # implies labelled
+        if obj is None:
+            self._unassigned += int(np.count_nonzero(counted))
+        else:
+            in_obj = obj >= 0
+            self._unassigned += int(np.count_nonzero(counted & ~in_obj))
+            sel = counted & in_obj
+            ids, inv = np.unique(obj[sel], return_inverse=True)
+            npts = np.bincount(inv, minlength=len(ids)).astype(np.int64)
+            tp = np.bincount(inv, weights=pred[sel], minlength=len(ids)).astype(np.int64)
+            present = np.unique(obj[in_obj])
+            self._skipped += len(present) - len(ids)
+            groups = np.full(len(ids), -1, np.int8)
+            if object_groups is not None:
+                missing = [int(i) for i in present if int(i) not in object_groups]
+                if missing:
+                    raise ValueError(
+                        f"{where}object_groups has no entry for object ids {missing[:10]}"
+                    )
+                for k, i in enumerate(ids.tolist()):
+                    g = object_groups[i]
+                    if g is not None:
+                        if g not in GROUPS:
+                            raise ValueError(
+                                f"{where}object {i}: unknown class group {g!r} "
+                                f"(expected one of {GROUPS} or None)"
+                            )
+                        groups[k] = GROUPS.index(g)
+            self._obj_points.append(npts)
+            self._obj_tp.append(tp)
+            self._obj_group.append(groups)
+            self._obj_id.append(ids.astype(np.int64))
+            self._obj_scan.append(np.full(len(ids), self._num_scans, np.int64))
+        self._num_scans += 1
+
+    def update_from_scan(
+        self,
+        scan: Scan,
+        pred_moving: np.ndarray,
+        source: Literal["auto", "boxes", "instance"] = "auto",
+        margin: float = 0.0,
+    ) -> None:
+        """Add one scan with ground truth ``scan.mos`` / ``ego_mask`` and objects from
+        :func:`object_index_from_scan`. pred_moving: (N,) bool."""
+        if scan.mos is None:
+            raise ValueError(f"{scan.name or 'scan'}: has no MOS labels to evaluate against")
+        index, groups = object_index_from_scan(scan, source=source, margin=margin)
+        self.update(pred_moving, scan.mos, scan.ego_mask, index, groups, name=scan.name)
+
+    def merge(self, other: MOSMetrics) -> None:
+        """Add the counts of ``other`` (same size bins) to this accumulator."""
+        if other.size_bins != self.size_bins:
+            raise ValueError(f"size bins differ: {self.size_bins} vs {other.size_bins}")
+        self._conf = self._conf + other._conf
+        self._conf_wo = self._conf_wo + other._conf_wo
+        for a in ("_num_points", "_unknown", "_ego", "_unassigned", "_skipped"):
+            setattr(self, a, getattr(self, a) + getattr(other, a))
+        self._obj_points += other._obj_points
+        self._obj_tp += other._obj_tp
+        self._obj_group += other._obj_group
+        self._obj_id += other._obj_id
+        self._obj_scan += [s + self._num_scans for s in other._obj_scan]
+        self._num_scans += other._num_scans
+
+    def objects(self) -> dict[str, np.ndarray]:
+        """Per-object records (M,) arrays: scan (update index), id, group ('' none), points, tp."""
+
+        def cat(parts: list[np.ndarray], dtype: Any) -> np.ndarray:
+            return np.concatenate(parts).astype(dtype) if parts else np.zeros(0, dtype)
+
+        g = cat(self._obj_group, np.int8)
+        names = np.array([*GROUPS, ""], dtype=object)
+        return {
+            "scan": cat(self._obj_scan, np.int64),
+            "id": cat(self._obj_id, np.int64),
+            "group": names[np.where(g < 0, len(GROUPS), g)].astype(str),
+            "points": cat(self._obj_points, np.int64),
+            "tp": cat(self._obj_tp, np.int64),
+        }
+
+    def compute(self) -> MOSReport:
+        """The report over everything added so far."""
+        o = self.objects()
+        npts, tp, grp = o["points"], o["tp"], o["group"]
+        rec = tp / np.maximum(npts, 1)
+
+        def mean(mask: np.ndarray) -> float:
+            return float(rec[mask].mean()) if mask.any() else math.nan
+
+        labels = size_bin_labels(self.size_bins)
+        bin_of = np.digitize(npts, self.size_bins) - 1  # npts >= 1 >= edges[0], so bin >= 0
+        return MOSReport(
+            recall_obj=mean(np.ones(len(rec), bool)),
+            recall_obj_by_group={g: mean(grp == g) for g in GROUPS},
+            objects_by_group={g: int(np.count_nonzero(grp == g)) for g in GROUPS},
+            recall_obj_by_size={lab: mean(bin_of == k) for k, lab in enumerate(labels)},
+            objects_by_size={
+                lab: int(np.count_nonzero(bin_of == k)) for k, lab in enumerate(labels)
+            },
+            size_bins=self.size_bins,
+            num_objects=len(rec),
+            skipped_objects=self._skipped,
+            object_tp=int(tp.sum()),
+            object_points=int(npts.sum()),
+            iou_wo=self._conf_wo.iou,
+            iou=self._conf.iou,
+            confusion_wo=self._conf_wo,
+            confusion=self._conf,
+            num_scans=self._num_scans,
+            num_points=self._num_points,
+            unknown_points=self._unknown,
+            ego_points=self._ego,
+            unassigned_moving_points=self._unassigned,
+        )
+
+
+# --- ground-truth objects of a scan ------------------------------------------------------------
+
+
+def object_groups_from_classes(object_cls: Mapping[int, int]) -> dict[int, str | None]:
+    """object id -> class group via :data:`topmos.data.classes.CLASS_GROUP` (internal classes)."""
+    out: dict[int, str | None] = {}
+    for i, c in object_cls.items():
+        if int(c) not in CLASS_GROUP:
+            raise ValueError(f"object {i}: {c} is not an internal class id (topmos Cls)")
+        out[int(i)] = CLASS_GROUP[int(c)]
+    return out
+
+
+def object_index_from_scan(
+    scan: Scan,
+    source: Literal["auto", "boxes", "instance"] = "auto",
+    margin: float = 0.0,
+) -> tuple[np.ndarray, dict[int, str | None]]:
+    """Ground-truth moving objects of one scan: ``(object_index (N,) int64, id -> class group)``.
+
+    ``boxes`` (nuScenes, synthetic): a point belongs to box k (object id = k, the row in
+    ``scan.boxes``) if it lies in that box (first containing box among those with ``moving == 1``,
+    enlarged by ``margin`` m) AND its own label is moving (``mos == 1``) AND it is not an ego point.
+    Boxes with static/unknown state are not objects; points of a moving box that are labelled static
+    or unknown (ground, overlap with a parked car, ambiguous) are not object points.
+
+    ``instance`` (SemanticKITTI): points with ``mos == 1``, an instance id > 0 and not ego; object id
+    = ``(semantic << 32) | instance`` (SemanticKITTI instance ids are only unique per class), or the
+    instance id alone when ``scan.semantic`` is None (group None then).
+
+    ``auto``: boxes if the scan has at least one box, else instance ids if present, else boxes
+    (an empty box list: no objects). A scan with neither is an error.
+    """
+    where = scan.name or "scan"
+    if scan.mos is None:
+        raise ValueError(f"{where}: has no MOS labels, cannot define its moving objects")
+    n = len(scan)
+    if source == "auto":
+        if scan.boxes is not None and len(scan.boxes) > 0:
+            source = "boxes"
+        elif scan.instance is not None:
+            source = "instance"
+        elif scan.boxes is not None:
+            source = "boxes"
+        else:
+            raise ValueError(f"{where}: has neither boxes nor instance ids to define objects")
+    moving_pt = scan.mos == MOS_MOVING
+    if scan.ego_mask is not None:
+        moving_pt &= ~scan.ego_mask.astype(bool)
+    out = np.full(n, -1, np.int64)
+    if source == "boxes":
+        if scan.boxes is None:
+            raise ValueError(f"{where}: has no boxes (source='boxes')")
+        rows = np.flatnonzero(scan.boxes.moving == MOS_MOVING)
+        if len(rows) == 0 or not moving_pt.any():
+            return out, {}
+        k = scan.boxes.select(rows).points_inside(scan.points[moving_pt], margin=margin)
+        ids = np.where(k >= 0, rows[np.maximum(k, 0)], -1)
+        out[moving_pt] = ids
+        present = np.unique(ids[ids >= 0])
+        groups = object_groups_from_classes({int(i): int(scan.boxes.cls[i]) for i in present})
+        return out, groups
+    if source == "instance":
+        if scan.instance is None:
+            raise ValueError(f"{where}: has no instance ids (source='instance')")
+        sel = moving_pt & (scan.instance > 0)
+        inst = scan.instance.astype(np.int64)
+        if scan.semantic is None:
+            out[sel] = inst[sel]
+            return out, {int(i): None for i in np.unique(out[sel])}
+        sem = scan.semantic.astype(np.int64)
+        if sel.any() and sem[sel].min() < 0:
+            raise ValueError(f"{where}: negative semantic class on a moving point")
+        out[sel] = (sem[sel] << 32) | inst[sel]
+        present = np.unique(out[sel])
+        return out, object_groups_from_classes({int(i): int(i) >> 32 for i in present})
+    raise ValueError(f"{where}: unknown object source {source!r} (auto, boxes, instance)")
+
+
+# --- the semantic-kitti-api MOS convention -----------------------------------------------------
+
+#: semantic-kitti-api ``semantic-kitti-mos.yaml`` learning_map: raw id -> 0 unlabeled/1 static/2 moving
+KITTI_MOS_LEARNING_MAP: dict[int, int] = {
+    0: 0,
+    1: 0,
+    **{
+        k: 1
+        for k in (9, 10, 11, 13, 15, 16, 18, 20, 30, 31, 32, 40, 44, 48, 49, 50, 51, 52, 60, 70)
+        + (71, 72, 80, 81, 99)
+    },
+    **{k: 2 for k in range(251, 260)},
+}
+#: the api's LUT has max_key + 100 entries, zero-filled (ids not in the map are unlabeled)
+KITTI_MOS_LUT: np.ndarray = np.zeros(max(KITTI_MOS_LEARNING_MAP) + 100, dtype=np.int32)
+KITTI_MOS_LUT[list(KITTI_MOS_LEARNING_MAP)] = list(KITTI_MOS_LEARNING_MAP.values())
+#: learning_map_inv: what to write in a prediction file for unlabeled / static / moving
+KITTI_MOS_INV: tuple[int, int, int] = (0, 9, 251)
+
+
+def kitti_mos_classes(raw: np.ndarray, where: str = "") -> np.ndarray:
+    """(N,) raw SemanticKITTI label words (uint32/int32; instance in the upper 16 bits) -> (N,)
+    int32 in {0 unlabeled, 1 static, 2 moving} exactly as ``evaluate_mos.py`` maps them.
+
+    The api would crash (IndexError) on a semantic id >= 359; here that is a clear error.
+    """
+    sem = np.asarray(raw).astype(np.int64, copy=False).reshape(-1) & 0xFFFF
+    if sem.size and sem.max() >= len(KITTI_MOS_LUT):
+        raise ValueError(
+            f"{where + ': ' if where else ''}semantic id {int(sem.max())} is outside the MOS label "
+            f"map (ids < {len(KITTI_MOS_LUT)})"
+        )
+    return KITTI_MOS_LUT[sem]
+
+
+def kitti_labels_to_mos(raw: np.ndarray, where: str = "") -> np.ndarray:
+    """(N,) raw SemanticKITTI label words -> (N,) int8 topmos MOS labels (-1 / 0 / 1)."""
+    return (kitti_mos_classes(raw, where) - 1).astype(np.int8)
+
+
+@dataclass
+class KittiMOSResult:
+    """semantic-kitti-api MOS evaluation. conf: (3, 3) int64, ``conf[pred, gt]`` over
+    {0 unlabeled, 1 static, 2 moving}; tp/fp/fn: (3,) after zeroing the ignored GT column 0."""
+
+    conf: np.ndarray
+    tp: np.ndarray
+    fp: np.ndarray
+    fn: np.ndarray
+    iou: np.ndarray  # (3,) tp / (tp + fp + fn + 1e-15), as the api
+
+    @property
+    def iou_moving(self) -> float:
+        """The number ``evaluate_mos.py`` prints as ``iou_moving``."""
+        return float(self.iou[2])
+
+    @property
+    def iou_static(self) -> float:
+        return float(self.iou[1])
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "iou_moving": self.iou_moving,
+            "iou_static": self.iou_static,
+            "conf_pred_by_gt": self.conf.tolist(),
+            "tp": self.tp.tolist(),
+            "fp": self.fp.tolist(),
+            "fn": self.fn.tolist(),
+        }
+
+
+class KittiMOSEvaluator:
+    """Pooled 3x3 confusion matrix over a split, semantic-kitti-api ``evaluate_mos.py`` style."""
+
+    def __init__(self) -> None:
+        self.conf = np.zeros((3, 3), dtype=np.int64)
+
+    def add(
+        self, label: np.ndarray, pred: np.ndarray, limit: int | None = None, where: str = ""
+    ) -> None:
+        """label, pred: (N,) raw label words of one scan (``limit``: only the first N points)."""
+        gt = kitti_mos_classes(label, where)
+        pr = kitti_mos_classes(pred, where)
+        if limit is not None:
+            gt, pr = gt[:limit], pr[:limit]
+        if gt.shape != pr.shape:
+            raise ValueError(
+                f"{where + ': ' if where else ''}label has {len(gt)} points, prediction {len(pr)}"
+            )
+        np.add.at(self.conf, (pr, gt), 1)
+
+    def result(self) -> KittiMOSResult:
+        conf = self.conf.copy()
+        conf[:, 0] = 0  # learning_ignore: GT class 0 (unlabeled/outlier) never counts
+        tp = np.diag(conf).copy()
+        fp = conf.sum(axis=1) - tp
+        fn = conf.sum(axis=0) - tp
+        return KittiMOSResult(self.conf.copy(), tp, fp, fn, tp / (tp + fp + fn + 1e-15))
+
+
+def kitti_mos_iou(
+    labels: np.ndarray | Iterable[np.ndarray],
+    predictions: np.ndarray | Iterable[np.ndarray],
+    limit: int | None = None,
+) -> KittiMOSResult:
+    """The semantic-kitti-api MOS IoU of raw label / prediction words (one (N,) array each, or
+    iterables of per-scan arrays paired in order). ``.iou_moving`` is the benchmark number."""
+    ev = KittiMOSEvaluator()
+    if isinstance(labels, np.ndarray) and isinstance(predictions, np.ndarray):
+        ev.add(labels, predictions, limit)
+        return ev.result()
+    lab, prd = list(labels), list(predictions)
+    if len(lab) != len(prd):
+        raise ValueError(f"{len(lab)} label arrays but {len(prd)} prediction arrays")
+    for i, (a, b) in enumerate(zip(lab, prd, strict=True)):
+        ev.add(a, b, limit, where=f"scan {i}")
+    return ev.result()
