@@ -15,6 +15,7 @@ from topmos.evaluation.metrics import (
     kitti_mos_iou,
     object_groups_from_classes,
     object_index_from_scan,
+    point_outcomes,
     size_bin_labels,
 )
 
@@ -410,3 +411,20 @@ def test_kitti_mos_iou_equals_naive_and_mosmetrics():
     assert 0.0 < one.iou_static < 1.0
     with pytest.raises(ValueError, match="label has 3 points, prediction 2"):
         kitti_mos_iou(np.zeros(3, np.uint32), np.zeros(2, np.uint32))
+
+
+def test_point_outcomes_agree_with_confusion():
+    rng = np.random.default_rng(5)
+    pred, mos, ego, _, _ = _random_scan(rng)
+    out = point_outcomes(pred, mos, ego)
+    m = MOSMetrics()
+    m.update(pred, mos, ego)
+    c = m.compute().confusion_wo
+    assert [int((out == k).sum()) for k in (3, 1, 2, 0)] == [c.tp, c.fp, c.fn, c.tn]
+    assert (out[mos == -1] == -1).all() and (out[ego] == -1).all()
+    assert point_outcomes(np.array([1, 0, 1, 0], bool), np.array([1, 1, 0, 0])).tolist() == [
+        3,
+        2,
+        1,
+        0,
+    ]

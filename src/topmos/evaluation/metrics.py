@@ -135,6 +135,8 @@ class MOSReport:
     ``object_index`` but had no counted point (all unknown / ego / not moving in the GT).
     object_tp / object_points: summed TP_i and |O_i| over all objects.
     unassigned_moving_points: GT moving points (not ego) outside every object.
+    extras: free-form numbers a caller attaches (e.g. the semantic-kitti-api ``iou_moving``);
+    written under ``"extras"`` by :meth:`to_dict` when not empty.
     """
 
     recall_obj: float
@@ -434,6 +436,27 @@ class MOSMetrics:
             ego_points=self._ego,
             unassigned_moving_points=self._unassigned,
         )
+
+
+#: per-point outcome codes of :func:`point_outcomes` (for TP / FP / FN / TN pictures)
+OUTCOME_IGNORED, OUTCOME_TN, OUTCOME_FP, OUTCOME_FN, OUTCOME_TP = -1, 0, 1, 2, 3
+
+
+def point_outcomes(
+    pred_moving: np.ndarray, mos: np.ndarray, ego_mask: np.ndarray | None = None
+) -> np.ndarray:
+    """(N,) int8 outcome of each point under IoU_w/o: 3 TP, 2 FN, 1 FP, 0 TN, -1 ignored
+    (unknown label or ego point). pred_moving: (N,) bool; mos: (N,) 0/1/-1; ego_mask: (N,) bool."""
+    pred = np.asarray(pred_moving, dtype=bool)
+    mos = np.asarray(mos)
+    if pred.shape != mos.shape or pred.ndim != 1:
+        raise ValueError(f"pred_moving {pred.shape} and mos {mos.shape} must be equal (N,) arrays")
+    gt = mos == MOS_MOVING
+    out = (2 * gt + pred).astype(np.int8)  # 0 TN, 1 FP, 2 FN, 3 TP
+    out[mos == MOS_UNKNOWN] = OUTCOME_IGNORED
+    if ego_mask is not None:
+        out[np.asarray(ego_mask, dtype=bool)] = OUTCOME_IGNORED
+    return out
 
 
 # --- ground-truth objects of a scan ------------------------------------------------------------
