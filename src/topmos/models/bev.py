@@ -1,0 +1,120 @@
+"""Bird's-eye-view neck: per-point features splatted into a dense BEV grid, then 2D convolutions.
+
+The dense baselines (4DOcc, UnO) query a feature map anywhere in the bounded area, including
+empty space and future times. TOP's ports build it from the 4D UNet's sparse voxel output over all
+time slices (strided sparse convs, sum-pooled over z and t). topmos' encoder hands the pre-text
+tasks the features of the *current* scan's points only, so this neck scatter-means those features
+into BEV cells, adds a ``log(1 + count)`` occupancy channel (so empty cells are distinguishable
+from cells with zero-valued features), and propagates them with 3x3 convolutions. This is a
+documented deviation from the originals (baselines.md, section 4); only the encoder transfers to
+fine-tuning, the neck is discarded.
+
+Layout: ``(B, C, Y, X)``; BEV cell ``(iy, ix)`` covers
+``[x_min + ix * cell, x_min + (ix + 1) * cell) x [y_min + iy * cell, ...)``.
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import nn
+
+
+def splat_bev(
+    features: torch.Tensor,
+    xy: torch.Tensor,
+    batch: torch.Tensor,
+    batch_size: int,
+    lower_xy: tuple[float, float],
+    cell: float,
+    shape_yx: tuple[int, int],
+) -> torch.Tensor:
+    """Scatter-mean point features into BEV cells.
+
+    features: (N, C); xy: (N, 2) positions in metres; batch: (N,) int64 sample of each point.
+    Points outside the area are dropped. Returns (B, C + 1, Y, X): the mean feature of the points
+    in each cell (0 where empty) and, as the last channel, ``log(1 + number of points)``.
+    """
+    if features.ndim != 2 or xy.shape != (len(features), 2) or batch.shape != (len(features),):
+        raise ValueError(
+            f"splat_bev: features (N, C), xy (N, 2), batch (N,) expected, got "
+            f"{tuple(features.shape)}, {tuple(xy.shape)}, {tuple(batch.shape)}"
+        )
+    ny, nx = shape_yx
+    c = features.shape[1]
+    ix = torch.floor((xy[:, 0].to(torch.float64) - lower_xy[0]) / cell).long()
+    iy = torch.floor((xy[:, 1].to(torch.float64) - lower_xy[1]) / cell).long()
+    keep = (ix >= 0) & (ix < nx) & (iy >= 0) & (iy < ny) & (batch >= 0) & (batch < batch_size)
+    flat = (batch[keep].long() * ny + iy[keep]) * nx + ix[keep]
+    n_cells = batch_size * ny * nx
+    summed = features.new_zeros(n_cells, c).index_add(0, flat, features[keep])
+    count = features.new_zeros(n_cells).index_add(0, flat, features.new_ones(len(flat)))
+    mean = summed / count.clamp_min(1.0)[:, None]
+    out = torch.cat([mean, torch.log1p(count)[:, None]], dim=1)
+    return out.view(batch_size, ny, nx, c + 1).permute(0, 3, 1, 2).contiguous()
+
+
+class BEVNeck(nn.Module):
+    """Splat, a 1x1 projection, then ``n_layers`` 3x3 convs (BN + ReLU on all but the last).
+
+    ``in_dim``: point-feature width; ``out_dim``: output channels; ``hidden``: width of the 3x3
+    stack. ``forward(features, xy, batch, batch_size) -> (B, out_dim, Y, X)``.
+    """
+
+    def __init__(
+        self,
+        in_dim: int,
+        out_dim: int,
+        lower_xy: tuple[float, float],
+        cell: float,
+        shape_yx: tuple[int, int],
+        hidden: int = 128,
+        n_layers: int = 5,
+    ):
+        super().__init__()
+        if n_layers < 1:
+            raise ValueError(f"BEVNeck: n_layers must be >= 1, got {n_layers}")
+        self.lower_xy = (float(lower_xy[0]), float(lower_xy[1]))
+        self.cell = float(cell)
+        self.shape_yx = (int(shape_yx[0]), int(shape_yx[1]))
+        layers: list[nn.Module] = [nn.Conv2d(in_dim + 1, hidden, 1)]
+        for i in range(n_layers):
+            last = i == n_layers - 1
+            layers.append(nn.Conv2d(hidden, out_dim if last else hidden, 3, padding=1, bias=last))
+            if not last:
+                layers += [nn.BatchNorm2d(hidden), nn.ReLU(inplace=True)]
+        self.net = nn.Sequential(*layers)
+
+    def forward(
+        self, features: torch.Tensor, xy: torch.Tensor, batch: torch.Tensor, batch_size: int
+    ) -> torch.Tensor:
+        bev = splat_bev(features, xy, batch, batch_size, self.lower_xy, self.cell, self.shape_yx)
+        return self.net(bev)
+
+
+def bilinear_lookup(
+    bev: torch.Tensor,
+    xy: torch.Tensor,
+    batch: torch.Tensor,
+    lower_xy: tuple[float, float],
+    cell: float,
+) -> torch.Tensor:
+    """Bilinear read of a BEV map at metric positions (cell centres as samples, zero outside).
+
+    bev: (B, C, Y, X); xy: (Q, 2) metres; batch: (Q,) int64 sample of each query.
+    Returns (Q, C). Differentiable w.r.t. both ``bev`` and ``xy``.
+    """
+    b, c, ny, nx = bev.shape
+    # continuous index with cell centres at integers
+    fx = (xy[:, 0] - lower_xy[0]) / cell - 0.5
+    fy = (xy[:, 1] - lower_xy[1]) / cell - 0.5
+    x0, y0 = torch.floor(fx), torch.floor(fy)
+    wx1, wy1 = fx - x0, fy - y0
+    flat = bev.permute(0, 2, 3, 1).reshape(-1, c)
+    out = bev.new_zeros(len(xy), c)
+    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
+        cx, cy = (x0 + dx).long(), (y0 + dy).long()
+        w = (wx1 if dx else 1 - wx1) * (wy1 if dy else 1 - wy1)
+        ok = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
+        idx = (batch.long() * ny + cy.clamp(0, ny - 1)) * nx + cx.clamp(0, nx - 1)
+        out = out + flat[idx] * (w * ok.to(w.dtype))[:, None]
+    return out

@@ -1,0 +1,106 @@
+"""MLP heads: a generic :class:`MLP` and TOP's :class:`OccupancyDecoder` ``u_k = h(f(o_k) + F_i)``."""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Literal
+
+import torch
+from torch import Tensor, nn
+
+from topmos.models.encoding import positional_encoding_4d
+
+TOP_DECODER_DIMS = (128, 256, 128, 64, 32, 16, 3)  # the authors' shallow decoder
+OCCUPANCY_CLASSES = ("free", "occupied", "unknown")
+
+
+class MLP(nn.Module):
+    """Linear layers ``dims[0] -> dims[1] -> ... -> dims[-1]`` with ReLU between them.
+
+    ``norm``: ``None``, ``"layer"`` (LayerNorm) or ``"batch"`` (BatchNorm1d) after each hidden
+    Linear. The last layer is linear (logits) unless ``final_activation``. Input (K, dims[0]) ->
+    (K, dims[-1]).
+    """
+
+    def __init__(
+        self,
+        dims: Sequence[int],
+        norm: Literal["layer", "batch"] | None = None,
+        dropout: float = 0.0,
+        final_activation: bool = False,
+    ) -> None:
+        super().__init__()
+        dims = [int(d) for d in dims]
+        if len(dims) < 2 or any(d < 1 for d in dims):
+            raise ValueError(f"MLP: need at least two positive widths, got {dims}")
+        if norm not in (None, "layer", "batch"):
+            raise ValueError(f"MLP: norm must be None, 'layer' or 'batch', got {norm!r}")
+        layers: list[nn.Module] = []
+        for k, (a, b) in enumerate(zip(dims[:-1], dims[1:], strict=True)):
+            last = k == len(dims) - 2
+            layers.append(nn.Linear(a, b))
+            if not last or final_activation:
+                if norm == "layer":
+                    layers.append(nn.LayerNorm(b))
+                elif norm == "batch":
+                    layers.append(nn.BatchNorm1d(b))
+                layers.append(nn.ReLU(inplace=True))
+                if dropout > 0:
+                    layers.append(nn.Dropout(dropout))
+        self.net = nn.Sequential(*layers)
+        self.dims = tuple(dims)
+
+    def forward(self, x: Tensor) -> Tensor:
+        return self.net(x)
+
+
+class OccupancyDecoder(nn.Module):
+    """TOP decoder: ``u_k = h(f(o_k, t_k) + F_{i(k)})`` -> free / occupied / unknown logits.
+
+    ``hidden`` are the widths between ``dim`` and the 3 logits (authors: 256, 128, 64, 32, 16).
+    Positional encoding parameters are those of :func:`positional_encoding_4d`.
+    """
+
+    def __init__(
+        self,
+        dim: int = 128,
+        hidden: Sequence[int] = TOP_DECODER_DIMS[1:-1],
+        num_classes: int = 3,
+        norm: Literal["layer", "batch"] | None = None,
+        scale_xyz: float = 10.0,
+        scale_t: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.dim = dim
+        self.scale_xyz, self.scale_t = scale_xyz, scale_t
+        self.mlp = MLP([dim, *hidden, num_classes], norm=norm)
+
+    def forward(
+        self, beam_features: Tensor, positions: Tensor, times: Tensor, beam_index: Tensor
+    ) -> Tensor:
+        """Logits (K, num_classes).
+
+        ``beam_features``: (N, dim) per current-beam (current point) features F.
+        ``positions``: (K, 3) sample positions o_k in metres (same frame as the encoder input).
+        ``times``: (K,) sample times in scans (the adjacent scan's time index, or 0 for t0).
+        ``beam_index``: (K,) int64 rows of ``beam_features`` owning each sample.
+        """
+        k = positions.shape[0]
+        if positions.ndim != 2 or positions.shape[1] != 3:
+            raise ValueError(
+                f"OccupancyDecoder: positions must be (K, 3), got {tuple(positions.shape)}"
+            )
+        if times.shape != (k,) or beam_index.shape != (k,):
+            raise ValueError(
+                f"OccupancyDecoder: times {tuple(times.shape)} and beam_index "
+                f"{tuple(beam_index.shape)} must be ({k},)"
+            )
+        if beam_features.ndim != 2 or beam_features.shape[1] != self.dim:
+            raise ValueError(
+                f"OccupancyDecoder: beam_features must be (N, {self.dim}), got "
+                f"{tuple(beam_features.shape)}"
+            )
+        xyzt = torch.cat([positions, times.to(positions.dtype).unsqueeze(1)], dim=1)
+        pe = positional_encoding_4d(xyzt, self.dim, scale_xyz=self.scale_xyz, scale_t=self.scale_t)
+        f = beam_features.index_select(0, beam_index.long())
+        return self.mlp(pe.to(f.dtype) + f)
