@@ -257,7 +257,8 @@ def test_bad_input_errors():
         m.update(np.array([0, 2, 1]), np.ones(3, np.int8))
     with pytest.raises(ValueError, match="-1 or an id"):
         m.update(np.zeros(2, bool), np.ones(2, np.int8), None, np.array([-2, 0]))
-    assert m.compute().num_scans == 0  # failed updates add nothing
+    r = m.compute()  # failed updates add nothing
+    assert r.num_scans == 0 and r.num_points == 0 and r.confusion.total == 0
 
 
 # --- objects from scans ------------------------------------------------------------------------

@@ -292,8 +292,9 @@ class MOSMetrics:
         name: scan identifier used in error messages.
         """
         where = f"{name}: " if name else ""
-        mos = _as_1d("mos", mos, None, where)
-        assert mos is not None
+        mos = np.asarray(mos)
+        if mos.ndim != 1:
+            raise ValueError(f"{where}mos must be 1-D (N,), got shape {mos.shape}")
         n = len(mos)
         pred = _as_bool_mask("pred_moving", _as_1d("pred_moving", pred_moving, n, where), where)
         if not np.issubdtype(mos.dtype, np.integer):
@@ -316,24 +317,21 @@ class MOSMetrics:
         labelled = mos != MOS_UNKNOWN
         gt = mos == MOS_MOVING
         keep_wo = labelled & ~ego
-        self._conf = self._conf + Confusion.from_masks(pred[labelled], gt[labelled])
-        self._conf_wo = self._conf_wo + Confusion.from_masks(pred[keep_wo], gt[keep_wo])
-        self._num_points += n
-        self._unknown += int(np.count_nonzero(~labelled))
-        self._ego += int(np.count_nonzero(ego))
-
         counted = gt & ~ego  # implies labelled
+        # objects first: every check that can fail runs before the accumulator changes
+        skipped = 0
+        records = None
         if obj is None:
-            self._unassigned += int(np.count_nonzero(counted))
+            unassigned = int(np.count_nonzero(counted))
         else:
             in_obj = obj >= 0
-            self._unassigned += int(np.count_nonzero(counted & ~in_obj))
+            unassigned = int(np.count_nonzero(counted & ~in_obj))
             sel = counted & in_obj
             ids, inv = np.unique(obj[sel], return_inverse=True)
             npts = np.bincount(inv, minlength=len(ids)).astype(np.int64)
             tp = np.bincount(inv, weights=pred[sel], minlength=len(ids)).astype(np.int64)
             present = np.unique(obj[in_obj])
-            self._skipped += len(present) - len(ids)
+            skipped = len(present) - len(ids)
             groups = np.full(len(ids), -1, np.int8)
             if object_groups is not None:
                 missing = [int(i) for i in present if int(i) not in object_groups]
@@ -350,11 +348,22 @@ class MOSMetrics:
                                 f"(expected one of {GROUPS} or None)"
                             )
                         groups[k] = GROUPS.index(g)
+            records = (npts, tp, groups, ids.astype(np.int64))
+
+        self._conf = self._conf + Confusion.from_masks(pred[labelled], gt[labelled])
+        self._conf_wo = self._conf_wo + Confusion.from_masks(pred[keep_wo], gt[keep_wo])
+        self._num_points += n
+        self._unknown += int(np.count_nonzero(~labelled))
+        self._ego += int(np.count_nonzero(ego))
+        self._unassigned += unassigned
+        self._skipped += skipped
+        if records is not None:
+            npts, tp, groups, ids64 = records
             self._obj_points.append(npts)
             self._obj_tp.append(tp)
             self._obj_group.append(groups)
-            self._obj_id.append(ids.astype(np.int64))
-            self._obj_scan.append(np.full(len(ids), self._num_scans, np.int64))
+            self._obj_id.append(ids64)
+            self._obj_scan.append(np.full(len(ids64), self._num_scans, np.int64))
         self._num_scans += 1
 
     def update_from_scan(
