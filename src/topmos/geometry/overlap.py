@@ -1,0 +1,441 @@
+"""Temporal overlapping points (TOP, Sec. 3.2 and appendix A): exact and sub-quadratic.
+
+Conventions
+-----------
+Everything is in the **current scan's sensor frame**: the current origin is 0, the adjacent scan's
+origin is ``a`` (both scans' points already transformed into this frame).
+
+* Current beam ``i``: ``d_i = p_i / |p_i|``, ``r_i = |p_i|``.
+  Adjacent beam ``j``: ``d_j = (p_j - a) / |p_j - a|``, ``r_j = |p_j - a|``.
+  ``theta`` is the beam divergence (rad), ``lambda_occ`` the occupied-confidence cut-off (0.9).
+* **Coplanarity**: a pair is coplanar iff ``|n_i . d_j| <= sin(theta/2)`` with
+  ``n_i = normalize(d_i x a)`` (the paper's ``|theta_ij| <= theta_dvg/2``).
+* ``alpha = arccos(d_i . d_j)``. **Scenario 1** iff ``alpha > theta``, else **scenario 2**.
+* With ``m = d_i x d_j``: the distance along the current beam of the centre-line intersection
+  is ``s_q = ((a x d_j) . m) / |m|^2``.
+* Scenario 1: one sample at ``s = s_q``.
+* Scenario 2: ``|b_i| = (s_q (S + T) - |q - a| T) / (S + 2 T)`` (appendix A) with
+  ``S = sin(alpha/2)``, ``T = tan(theta/2)``, ``q = s_q d_i``. Candidate samples:
+  ``s1 = r_i`` (the hit point), ``s2 = p_j . d_i`` (projection of the adjacent hit),
+  ``s3 = (s1+s2)/2``, ``s4 = (s1+s_q)/2``, ``s5 = (s2+s_q)/2``; those in ``[|b_i|, s_q]`` are kept.
+* Each sample's distance along the adjacent beam is ``u = (s d_i - a) . d_j``. It is kept only if
+  ``0 <= s <= max_range``, ``0 <= u <= max_range`` and its confidence ``>= min_confidence``.
+* Confidence ``w = 1`` if ``u <= r_j`` else ``exp(-(u - r_j))``. Label: free (0) if ``u < r_j``;
+  occupied (1) if ``u >= r_j`` and ``w >= lambda_occ``; unknown (2) otherwise.
+
+Degenerate cases
+----------------
+* **Static sensor**: if ``|a| < STATIC_BASELINE`` (1 mm) the plane through the baseline is
+  undefined. Pairs are then those with ``alpha <= theta``, only ``s1, s2, s3`` are sampled (no
+  ``[|b_i|, s_q]`` interval, since ``q`` is undefined) and every sample is scenario 2.
+* Otherwise, pairs with ``|m|^2 <= DEGENERATE_M2`` (parallel centre lines, ``q`` at infinity) are
+  skipped, and current beams with ``|d_i x a| <= PARALLEL_EPS |a|`` (exactly along the baseline,
+  no reference plane) get no pairs.
+* Points closer than ``MIN_BEAM_RANGE`` to their own origin are not beams and get no samples.
+
+Algorithm (why it is exact)
+---------------------------
+Let ``e1, e2`` be an orthonormal basis of the plane perpendicular to ``â = a/|a|``. Every plane
+through the baseline ``(0, a)`` is a member of a pencil, given by the angle of its normal in
+``(e1, e2)``. For any unit ``d`` define ``phi(d)`` = angle of ``normalize(d x a)`` and
+``rho(d) = |d x â|`` (the sine of the angle between ``d`` and the baseline). Then, exactly,
+``n_i . d_j = rho_j sin(phi_i - phi_j)``: the coplanarity test only depends on the pencil angles and
+on ``rho_j``, and is a window ``|sin(phi_i - phi_j)| <= sin(theta/2) / rho_j``, i.e. ``phi_i`` must lie
+within ``w_j = arcsin(min(1, sin(theta/2) / rho_j))`` of ``phi_j`` modulo ``pi``. Adjacent beams with
+``rho_j <= sin(theta/2)`` (within ``theta/2`` of the baseline) are coplanar with every current beam
+and take the whole range. Current beams are sorted by ``psi = phi mod pi``; each adjacent beam's
+window is found by binary search in the sorted angles (extended by ``+-pi`` for the wrap-around).
+The window is widened by ``WINDOW_SLACK`` (and the bound by ``BOUND_SLACK``), far above the
+float64 rounding of the angles, so it is a *superset* of the coplanar pairs; the exact test above
+is then applied to every candidate, so the result equals the all-pairs search. The cost is the
+number of candidates (~ the number of coplanar pairs) plus ``O((N + M) log N)``, in chunks of at most
+``chunk_size`` candidates. The static case uses a hash grid on the unit directions with cells at
+least the chord ``2 sin(theta/2)`` wide (27 neighbour cells), then the exact ``alpha <= theta`` test.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+FREE, OCCUPIED, UNKNOWN = 0, 1, 2
+LABEL_NAMES = ("free", "occupied", "unknown")
+
+STATIC_BASELINE = 1e-3  # m: below this the sensor is treated as static
+DEGENERATE_M2 = 1e-18  # |d_i x d_j|^2 at or below this: parallel centre lines, pair skipped
+PARALLEL_EPS = 1e-12  # |d_i x a| <= PARALLEL_EPS |a|: current beam along the baseline
+MIN_BEAM_RANGE = 1e-6  # m: shorter "beams" carry no direction
+WINDOW_SLACK = 1e-9  # rad added to every pencil-angle window (>> float64 angle rounding)
+BOUND_SLACK = 1e-12  # added to sin(theta/2) when deriving the window (>> dot-product rounding)
+_ARCCOS_BAND = 1e-9  # |c - cos(theta)| below which alpha is computed with arccos itself
+
+
+@dataclass
+class OverlapSamples:
+    """K temporal overlapping samples (struct of arrays, all of length K).
+
+    beam_index: (K,) int32, index into the current points.
+    adjacent_index: (K,) int32, index into the adjacent points.
+    distance: (K,) float32, ``s``: distance along the current beam (m, current frame).
+    label: (K,) uint8, 0 free / 1 occupied / 2 unknown.
+    confidence: (K,) float32, ``w`` in [min_confidence, 1].
+    scenario: (K,) uint8, 1 or 2.
+    """
+
+    beam_index: np.ndarray
+    adjacent_index: np.ndarray
+    distance: np.ndarray
+    label: np.ndarray
+    confidence: np.ndarray
+    scenario: np.ndarray
+
+    def __post_init__(self) -> None:
+        k = len(self.beam_index)
+        for f in fields(self):
+            if len(getattr(self, f.name)) != k:
+                raise ValueError(
+                    f"OverlapSamples.{f.name} has {len(getattr(self, f.name))} rows, expected {k}"
+                )
+
+    def __len__(self) -> int:
+        return len(self.beam_index)
+
+    @staticmethod
+    def empty() -> OverlapSamples:
+        return OverlapSamples(
+            beam_index=np.zeros(0, np.int32),
+            adjacent_index=np.zeros(0, np.int32),
+            distance=np.zeros(0, np.float32),
+            label=np.zeros(0, np.uint8),
+            confidence=np.zeros(0, np.float32),
+            scenario=np.zeros(0, np.uint8),
+        )
+
+    def select(self, index: np.ndarray) -> OverlapSamples:
+        """The samples at ``index`` (bool mask or integer index array)."""
+        return OverlapSamples(*(getattr(self, f.name)[index] for f in fields(self)))
+
+    def positions(self, current_points: np.ndarray) -> np.ndarray:
+        """(K, 3) float32 sample positions ``s d_i`` in the current frame."""
+        p = np.asarray(current_points, dtype=np.float64)[self.beam_index]
+        d = p / np.linalg.norm(p, axis=1, keepdims=True)
+        return (d * self.distance[:, None]).astype(np.float32)
+
+    def counts(self) -> dict[str, int]:
+        """Number of samples per label name."""
+        c = np.bincount(self.label, minlength=3)
+        return {name: int(c[k]) for k, name in enumerate(LABEL_NAMES)}
+
+
+def _check_points(x: np.ndarray, what: str) -> np.ndarray:
+    x = np.asarray(x, dtype=np.float64)
+    if x.ndim != 2 or x.shape[1] != 3:
+        raise ValueError(f"temporal_overlap: {what} must be (N, 3), got shape {x.shape}")
+    if not np.isfinite(x).all():
+        raise ValueError(f"temporal_overlap: {what} contain non-finite values")
+    return x
+
+
+def _baseline_basis(a_hat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Orthonormal (e1, e2) with e1 x e2 = a_hat."""
+    helper = np.eye(3)[int(np.argmin(np.abs(a_hat)))]
+    e1 = np.cross(helper, a_hat)
+    e1 /= np.linalg.norm(e1)
+    e2 = np.cross(a_hat, e1)
+    return e1, e2
+
+
+class _Labeller:
+    """Applies the common filters and the occupancy measurement to samples."""
+
+    def __init__(self, lambda_occ: float, max_range: float, min_confidence: float):
+        self.lam, self.rmax, self.wmin = lambda_occ, max_range, min_confidence
+
+    def __call__(self, s: np.ndarray, u: np.ndarray, r_j: np.ndarray):
+        with np.errstate(over="ignore"):
+            w = np.where(u <= r_j, 1.0, np.exp(-(u - r_j)))
+        keep = (s >= 0.0) & (s <= self.rmax) & (u >= 0.0) & (u <= self.rmax) & (w >= self.wmin)
+        label = np.where(u < r_j, FREE, np.where(w >= self.lam, OCCUPIED, UNKNOWN))
+        return keep, label.astype(np.uint8), w
+
+
+def temporal_overlap(
+    current_points: np.ndarray,
+    adjacent_points: np.ndarray,
+    adjacent_origin: np.ndarray,
+    beam_divergence: float,
+    lambda_occ: float = 0.9,
+    max_range: float = 100.0,
+    min_confidence: float = 0.1,
+    chunk_size: int = 1 << 20,
+) -> OverlapSamples:
+    """Temporal overlapping samples of one current scan against one adjacent scan.
+
+    current_points: (N, 3), current sensor frame (origin 0).
+    adjacent_points: (M, 3), adjacent scan's points transformed into the current sensor frame.
+    adjacent_origin: (3,), the adjacent sensor's position in the current sensor frame.
+    beam_divergence: ``theta`` in rad (0 < theta < pi/2).
+    chunk_size: candidate pairs processed at once (bounds the memory; not the result).
+
+    Returns the samples (see the module docstring for every convention), sorted by
+    (beam_index, adjacent_index, distance).
+    """
+    cur = _check_points(current_points, "current_points")
+    adj = _check_points(adjacent_points, "adjacent_points")
+    a = np.asarray(adjacent_origin, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise ValueError(f"temporal_overlap: adjacent_origin must be 3 finite numbers, got {a}")
+    theta = float(beam_divergence)
+    if not 0.0 < theta < np.pi / 2:
+        raise ValueError(f"temporal_overlap: beam_divergence must be in (0, pi/2) rad, got {theta}")
+    if not 0.0 < lambda_occ <= 1.0 or not 0.0 < min_confidence <= 1.0:
+        raise ValueError(
+            f"temporal_overlap: lambda_occ ({lambda_occ}) and min_confidence ({min_confidence}) "
+            "must be in (0, 1]"
+        )
+    if not max_range > 0:
+        raise ValueError(f"temporal_overlap: max_range must be > 0, got {max_range}")
+    if chunk_size < 1:
+        raise ValueError(f"temporal_overlap: chunk_size must be >= 1, got {chunk_size}")
+
+    r_i = np.linalg.norm(cur, axis=1)
+    rel = adj - a
+    r_j = np.linalg.norm(rel, axis=1)
+    cur_ok = np.flatnonzero(r_i >= MIN_BEAM_RANGE)
+    adj_ok = np.flatnonzero(r_j >= MIN_BEAM_RANGE)
+    if len(cur_ok) == 0 or len(adj_ok) == 0:
+        return OverlapSamples.empty()
+    d_i = cur[cur_ok] / r_i[cur_ok, None]
+    d_j = rel[adj_ok] / r_j[adj_ok, None]
+    beams = _Beams(d_i, r_i[cur_ok], cur_ok, d_j, r_j[adj_ok], adj[adj_ok], adj_ok, a)
+    labeller = _Labeller(lambda_occ, max_range, min_confidence)
+    if np.linalg.norm(a) < STATIC_BASELINE:
+        parts = _static_samples(beams, theta, labeller, chunk_size)
+    else:
+        parts = _moving_samples(beams, theta, labeller, chunk_size)
+    return _assemble(parts, len(adj))
+
+
+@dataclass
+class _Beams:
+    d_i: np.ndarray  # (N', 3) current directions
+    r_i: np.ndarray  # (N',)
+    idx_i: np.ndarray  # (N',) original current indices
+    d_j: np.ndarray  # (M', 3) adjacent directions
+    r_j: np.ndarray  # (M',)
+    p_j: np.ndarray  # (M', 3) adjacent hits (current frame)
+    idx_j: np.ndarray  # (M',) original adjacent indices
+    a: np.ndarray  # (3,)
+
+
+# One part = (beam_index, adjacent_index, rank within the pair, s, label, w, scenario).
+_Part = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]
+
+
+def _assemble(parts: list[_Part], n_adjacent: int) -> OverlapSamples:
+    parts = [p for p in parts if len(p[0])]
+    if not parts:
+        return OverlapSamples.empty()
+    bi = np.concatenate([p[0] for p in parts]).astype(np.int64)
+    aj = np.concatenate([p[1] for p in parts]).astype(np.int64)
+    rank = np.concatenate([p[2] for p in parts]).astype(np.int64)
+    # Unique key per sample: (beam, adjacent, rank of its distance within the pair).
+    order = np.argsort((bi * n_adjacent + aj) * 8 + rank)
+    return OverlapSamples(
+        beam_index=bi[order].astype(np.int32),
+        adjacent_index=aj[order].astype(np.int32),
+        distance=np.concatenate([p[3] for p in parts])[order].astype(np.float32),
+        label=np.concatenate([p[4] for p in parts])[order],
+        confidence=np.concatenate([p[5] for p in parts])[order].astype(np.float32),
+        scenario=np.concatenate([np.full(len(p[0]), p[6], np.uint8) for p in parts])[order],
+    )
+
+
+def _expand(lo: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """For ranges [lo_k, lo_k + counts_k): (owner k, position) of every element."""
+    total = int(counts.sum())
+    owner = np.repeat(np.arange(len(counts)), counts)
+    start = np.cumsum(counts) - counts
+    pos = np.arange(total) + np.repeat(lo - start, counts)
+    return owner, pos
+
+
+def _chunks(counts: np.ndarray, chunk_size: int) -> list[tuple[int, int]]:
+    """Split consecutive owners so that each chunk has about chunk_size candidates at most."""
+    cum = np.cumsum(counts)
+    bounds = [0]
+    while bounds[-1] < len(counts):
+        base = cum[bounds[-1] - 1] if bounds[-1] > 0 else 0
+        nxt = int(np.searchsorted(cum, base + chunk_size, side="right"))
+        bounds.append(max(nxt, bounds[-1] + 1))
+    return list(zip(bounds[:-1], bounds[1:], strict=True))
+
+
+def _pair_samples(
+    b: _Beams,
+    ii: np.ndarray,
+    jj: np.ndarray,
+    c: np.ndarray,
+    theta: float,
+    labeller: _Labeller,
+    static: bool,
+) -> list[_Part]:
+    """Samples of the coplanar pairs (ii, jj) (indices into b's arrays) with c = d_i . d_j."""
+    parts: list[_Part] = []
+    a = b.a
+    cos_t = np.cos(theta)
+    A_i = b.d_i @ a
+    A_j = b.d_j @ a
+    if static:
+        sc1 = np.zeros(len(ii), bool)
+    else:
+        sc1 = c < cos_t
+        band = np.flatnonzero(np.abs(c - cos_t) < _ARCCOS_BAND)
+        sc1[band] = np.arccos(np.clip(c[band], -1.0, 1.0)) > theta
+        # Scenario 1: s_q via (a x d_j).(d_i x d_j) = a.d_i - (a.d_j)(d_i.d_j), |m|^2 = 1 - c^2
+        # (well conditioned since alpha > theta).
+        k1 = np.flatnonzero(sc1)
+        i1, j1, c1 = ii[k1], jj[k1], c[k1]
+        s = (A_i[i1] - A_j[j1] * c1) / (1.0 - c1 * c1)
+        u = s * c1 - A_j[j1]
+        keep, label, w = labeller(s, u, b.r_j[j1])
+        parts.append(
+            (
+                b.idx_i[i1[keep]],
+                b.idx_j[j1[keep]],
+                np.zeros(int(keep.sum()), np.int8),
+                s[keep],
+                label[keep],
+                w[keep],
+                1,
+            )
+        )
+    k2 = np.flatnonzero(~sc1)
+    if len(k2) == 0:
+        return parts
+    i2, j2, c2 = ii[k2], jj[k2], c[k2]
+    di, dj = b.d_i[i2], b.d_j[j2]
+    s1 = b.r_i[i2]
+    s2 = np.einsum("kc,kc->k", b.p_j[j2], di)
+    if static:
+        cand = np.stack([s1, s2, 0.5 * (s1 + s2)], axis=1)
+    else:
+        m = np.cross(di, dj)
+        m2 = np.einsum("kc,kc->k", m, m)
+        ok = m2 > DEGENERATE_M2
+        i2, j2, c2, di, dj, s1, s2, m, m2 = (x[ok] for x in (i2, j2, c2, di, dj, s1, s2, m, m2))
+        s_q = np.einsum("kc,kc->k", np.cross(a, dj), m) / m2
+        alpha = np.arccos(np.clip(c2, -1.0, 1.0))
+        S, T = np.sin(alpha / 2.0), np.tan(theta / 2.0)
+        dist_qa = np.linalg.norm(s_q[:, None] * di - a, axis=1)
+        b_i = (s_q * (S + T) - dist_qa * T) / (S + 2.0 * T)
+        cand = np.stack([s1, s2, 0.5 * (s1 + s2), 0.5 * (s1 + s_q), 0.5 * (s2 + s_q)], axis=1)
+        inside = (cand >= b_i[:, None]) & (cand <= s_q[:, None])
+        cand = np.where(inside, cand, np.nan)
+    cand = np.sort(cand, axis=1)  # NaN last: the rank is the distance order within the pair
+    rows, cols = np.nonzero(~np.isnan(cand))
+    s = cand[rows, cols]
+    i2r, j2r = i2[rows], j2[rows]
+    u = s * c2[rows] - A_j[j2r]
+    keep, label, w = labeller(s, u, b.r_j[j2r])
+    parts.append(
+        (
+            b.idx_i[i2r[keep]],
+            b.idx_j[j2r[keep]],
+            cols[keep].astype(np.int8),
+            s[keep],
+            label[keep],
+            w[keep],
+            2,
+        )
+    )
+    return parts
+
+
+def _moving_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: int) -> list[_Part]:
+    a = b.a
+    a_norm = float(np.linalg.norm(a))
+    a_hat = a / a_norm
+    e1, e2 = _baseline_basis(a_hat)
+    sin_half = np.sin(theta / 2.0)
+
+    # Current beams: reference-plane normal n_i and its pencil angle.
+    n = np.cross(b.d_i, a)
+    n_norm = np.linalg.norm(n, axis=1)
+    has_plane = np.flatnonzero(n_norm > PARALLEL_EPS * a_norm)
+    if len(has_plane) == 0:
+        return []
+    n = n[has_plane] / n_norm[has_plane, None]
+    psi_i = np.mod(np.arctan2(n @ e2, n @ e1), np.pi)
+    order = np.argsort(psi_i)
+    cur_sorted = has_plane[order]  # index into b's current arrays, in pencil order
+    n_sorted = n[order]
+    N = len(order)
+    psi_ext = np.concatenate([psi_i[order] - np.pi, psi_i[order], psi_i[order] + np.pi])
+    cur_ext = np.tile(cur_sorted, 3)
+    n_ext = np.tile(n_sorted, (3, 1))
+
+    # Adjacent beams: pencil angle of their plane and the (conservative) window half-width.
+    x_j, y_j = b.d_j @ e1, b.d_j @ e2
+    rho_j = np.hypot(x_j, y_j)
+    psi_j = np.mod(np.arctan2(y_j, x_j) - np.pi / 2.0, np.pi)
+    with np.errstate(divide="ignore"):
+        ratio = np.minimum(1.0, (sin_half + BOUND_SLACK) / rho_j)
+    half = np.arcsin(ratio) + WINDOW_SLACK
+    full = half >= np.pi / 2.0
+    lo = np.searchsorted(psi_ext, psi_j - half, side="left")
+    hi = np.searchsorted(psi_ext, psi_j + half, side="right")
+    lo[full], hi[full] = N, 2 * N  # every current beam is a candidate
+    counts = hi - lo
+
+    parts: list[_Part] = []
+    for j0, j1 in _chunks(counts, chunk_size):
+        owner, pos = _expand(lo[j0:j1], counts[j0:j1])
+        jj = owner + j0
+        dj = b.d_j[jj]
+        nn = n_ext[pos]
+        dot = nn[:, 0] * dj[:, 0] + nn[:, 1] * dj[:, 1] + nn[:, 2] * dj[:, 2]
+        cop = np.flatnonzero(np.abs(dot) <= sin_half)  # the exact coplanarity test
+        jj, ii = jj[cop], cur_ext[pos[cop]]
+        di, dj = b.d_i[ii], dj[cop]
+        c = di[:, 0] * dj[:, 0] + di[:, 1] * dj[:, 1] + di[:, 2] * dj[:, 2]
+        parts += _pair_samples(b, ii, jj, c, theta, labeller, static=False)
+    return parts
+
+
+def _static_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: int) -> list[_Part]:
+    # Cells at least as wide as the largest chord 2 sin(alpha/2) of a pair (alpha <= theta plus
+    # the rounding of arccos near 1), so both directions of a pair are in neighbouring cells.
+    h = 2.0 * np.sin(theta / 2.0) + 1e-7
+    base = int(np.ceil(2.0 / h)) + 4
+    off = base // 2
+
+    def cell(d: np.ndarray) -> np.ndarray:
+        return np.floor(d / h).astype(np.int64) + off
+
+    def key(c: np.ndarray) -> np.ndarray:
+        return (c[:, 0] * base + c[:, 1]) * base + c[:, 2]
+
+    kj = key(cell(b.d_j))
+    order_j = np.argsort(kj)
+    kj_sorted = kj[order_j]
+    ci = cell(b.d_i)
+    shifts = (
+        np.array(np.meshgrid([-1, 0, 1], [-1, 0, 1], [-1, 0, 1], indexing="ij")).reshape(3, -1).T
+    )
+    qk = key((ci[:, None, :] + shifts[None]).reshape(-1, 3))  # (N*27,)
+    lo = np.searchsorted(kj_sorted, qk, side="left")
+    counts = np.searchsorted(kj_sorted, qk, side="right") - lo
+    owner_i = np.repeat(np.arange(len(b.d_i)), len(shifts))
+    parts: list[_Part] = []
+    for q0, q1 in _chunks(counts, chunk_size):
+        owner, pos = _expand(lo[q0:q1], counts[q0:q1])
+        ii = owner_i[q0 + owner]
+        jj = order_j[pos]
+        di, dj = b.d_i[ii], b.d_j[jj]
+        c = di[:, 0] * dj[:, 0] + di[:, 1] * dj[:, 1] + di[:, 2] * dj[:, 2]
+        near = np.flatnonzero(c > np.cos(theta) - 1e-6)
+        pair = near[np.arccos(np.clip(c[near], -1.0, 1.0)) <= theta]
+        parts += _pair_samples(b, ii[pair], jj[pair], c[pair], theta, labeller, static=True)
+    return parts
