@@ -152,12 +152,18 @@ class _Labeller:
     def __init__(self, lambda_occ: float, max_range: float, min_confidence: float):
         self.lam, self.rmax, self.wmin = lambda_occ, max_range, min_confidence
 
-    def __call__(self, s: np.ndarray, u: np.ndarray, r_j: np.ndarray):
-        with np.errstate(over="ignore"):
-            w = np.where(u <= r_j, 1.0, np.exp(-(u - r_j)))
+    def __call__(
+        self, s: np.ndarray, u: np.ndarray, r_j: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(keep mask, label uint8, confidence w) of samples at s (current) / u (adjacent)."""
+        excess = u - r_j
+        w = np.ones(len(u))
+        behind = np.flatnonzero(excess > 0.0)  # exp only where needed: most samples are free
+        w[behind] = np.exp(-excess[behind])
         keep = (s >= 0.0) & (s <= self.rmax) & (u >= 0.0) & (u <= self.rmax) & (w >= self.wmin)
-        label = np.where(u < r_j, FREE, np.where(w >= self.lam, OCCUPIED, UNKNOWN))
-        return keep, label.astype(np.uint8), w
+        # free if u < r_j, else occupied if w >= lambda_occ, else unknown
+        label = (excess >= 0.0).astype(np.uint8) * (1 + (w < self.lam)).astype(np.uint8)
+        return keep, label, w
 
 
 def temporal_overlap(
@@ -169,6 +175,7 @@ def temporal_overlap(
     max_range: float = 100.0,
     min_confidence: float = 0.1,
     chunk_size: int = 1 << 20,
+    sort: bool = True,
 ) -> OverlapSamples:
     """Temporal overlapping samples of one current scan against one adjacent scan.
 
@@ -177,6 +184,8 @@ def temporal_overlap(
     adjacent_origin: (3,), the adjacent sensor's position in the current sensor frame.
     beam_divergence: ``theta`` in rad (0 < theta < pi/2).
     chunk_size: candidate pairs processed at once (bounds the memory; not the result).
+    sort: sort the output (the default, and the documented order). ``False`` skips the sort
+        (a deterministic but unspecified order), for callers that subsample first.
 
     Returns the samples (see the module docstring for every convention), sorted by
     (beam_index, adjacent_index, distance).
@@ -214,7 +223,7 @@ def temporal_overlap(
         parts = _static_samples(beams, theta, labeller, chunk_size)
     else:
         parts = _moving_samples(beams, theta, labeller, chunk_size)
-    return _assemble(parts, len(adj))
+    return _assemble(parts, len(adj), sort)
 
 
 @dataclass
@@ -233,23 +242,26 @@ class _Beams:
 _Part = tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, int]
 
 
-def _assemble(parts: list[_Part], n_adjacent: int) -> OverlapSamples:
+def _assemble(parts: list[_Part], n_adjacent: int, sort: bool) -> OverlapSamples:
     parts = [p for p in parts if len(p[0])]
     if not parts:
         return OverlapSamples.empty()
-    bi = np.concatenate([p[0] for p in parts]).astype(np.int64)
-    aj = np.concatenate([p[1] for p in parts]).astype(np.int64)
-    rank = np.concatenate([p[2] for p in parts]).astype(np.int64)
-    # Unique key per sample: (beam, adjacent, rank of its distance within the pair).
-    order = np.argsort((bi * n_adjacent + aj) * 8 + rank)
-    return OverlapSamples(
-        beam_index=bi[order].astype(np.int32),
-        adjacent_index=aj[order].astype(np.int32),
-        distance=np.concatenate([p[3] for p in parts])[order].astype(np.float32),
-        label=np.concatenate([p[4] for p in parts])[order],
-        confidence=np.concatenate([p[5] for p in parts])[order].astype(np.float32),
-        scenario=np.concatenate([np.full(len(p[0]), p[6], np.uint8) for p in parts])[order],
+    bi = np.concatenate([p[0] for p in parts]).astype(np.int32)
+    aj = np.concatenate([p[1] for p in parts]).astype(np.int32)
+    out = OverlapSamples(
+        beam_index=bi,
+        adjacent_index=aj,
+        distance=np.concatenate([p[3] for p in parts]).astype(np.float32),
+        label=np.concatenate([p[4] for p in parts]),
+        confidence=np.concatenate([p[5] for p in parts]).astype(np.float32),
+        scenario=np.concatenate([np.full(len(p[0]), p[6], np.uint8) for p in parts]),
     )
+    if not sort:
+        return out
+    # Unique key per sample: (beam, adjacent, rank of its distance within the pair).
+    rank = np.concatenate([p[2] for p in parts])
+    key = (bi.astype(np.int64) * n_adjacent + aj) * 8 + rank
+    return out.select(np.argsort(key))
 
 
 def _expand(lo: np.ndarray, counts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -272,49 +284,21 @@ def _chunks(counts: np.ndarray, chunk_size: int) -> list[tuple[int, int]]:
     return list(zip(bounds[:-1], bounds[1:], strict=True))
 
 
-def _pair_samples(
+def _scenario2_samples(
     b: _Beams,
-    ii: np.ndarray,
-    jj: np.ndarray,
-    c: np.ndarray,
+    i2: np.ndarray,
+    j2: np.ndarray,
+    c2: np.ndarray,
     theta: float,
     labeller: _Labeller,
     static: bool,
 ) -> list[_Part]:
-    """Samples of the coplanar pairs (ii, jj) (indices into b's arrays) with c = d_i . d_j."""
+    """Samples of scenario-2 pairs (i2, j2) (indices into b's arrays) with c2 = d_i . d_j."""
     parts: list[_Part] = []
-    a = b.a
-    cos_t = np.cos(theta)
-    A_i = b.d_i @ a
-    A_j = b.d_j @ a
-    if static:
-        sc1 = np.zeros(len(ii), bool)
-    else:
-        sc1 = c < cos_t
-        band = np.flatnonzero(np.abs(c - cos_t) < _ARCCOS_BAND)
-        sc1[band] = np.arccos(np.clip(c[band], -1.0, 1.0)) > theta
-        # Scenario 1: s_q via (a x d_j).(d_i x d_j) = a.d_i - (a.d_j)(d_i.d_j), |m|^2 = 1 - c^2
-        # (well conditioned since alpha > theta).
-        k1 = np.flatnonzero(sc1)
-        i1, j1, c1 = ii[k1], jj[k1], c[k1]
-        s = (A_i[i1] - A_j[j1] * c1) / (1.0 - c1 * c1)
-        u = s * c1 - A_j[j1]
-        keep, label, w = labeller(s, u, b.r_j[j1])
-        parts.append(
-            (
-                b.idx_i[i1[keep]],
-                b.idx_j[j1[keep]],
-                np.zeros(int(keep.sum()), np.int8),
-                s[keep],
-                label[keep],
-                w[keep],
-                1,
-            )
-        )
-    k2 = np.flatnonzero(~sc1)
-    if len(k2) == 0:
+    if len(i2) == 0:
         return parts
-    i2, j2, c2 = ii[k2], jj[k2], c[k2]
+    a = b.a
+    A_j = b.d_j @ a
     di, dj = b.d_i[i2], b.d_j[j2]
     s1 = b.r_i[i2]
     s2 = np.einsum("kc,kc->k", b.p_j[j2], di)
@@ -373,8 +357,6 @@ def _moving_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: in
     n_sorted = n[order]
     N = len(order)
     psi_ext = np.concatenate([psi_i[order] - np.pi, psi_i[order], psi_i[order] + np.pi])
-    cur_ext = np.tile(cur_sorted, 3)
-    n_ext = np.tile(n_sorted, (3, 1))
 
     # Adjacent beams: pencil angle of their plane and the (conservative) window half-width.
     x_j, y_j = b.d_j @ e1, b.d_j @ e2
@@ -389,18 +371,51 @@ def _moving_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: in
     lo[full], hi[full] = N, 2 * N  # every current beam is a candidate
     counts = hi - lo
 
+    # Per-beam quantities as contiguous 1-D arrays (fast takes); current ones in pencil order,
+    # tiled three times to match psi_ext.
+    cur_ext = np.tile(cur_sorted, 3)
+    nx, ny, nz = (np.tile(n_sorted[:, k], 3) for k in range(3))
+    dix, diy, diz = (np.tile(b.d_i[cur_sorted, k], 3) for k in range(3))
+    ai_ext = np.tile(b.d_i[cur_sorted] @ a, 3)
+    djx, djy, djz = (np.ascontiguousarray(b.d_j[:, k]) for k in range(3))
+    A_j = b.d_j @ a
+    cos_t = np.cos(theta)
+
     parts: list[_Part] = []
     for j0, j1 in _chunks(counts, chunk_size):
         owner, pos = _expand(lo[j0:j1], counts[j0:j1])
         jj = owner + j0
-        dj = b.d_j[jj]
-        nn = n_ext[pos]
-        dot = nn[:, 0] * dj[:, 0] + nn[:, 1] * dj[:, 1] + nn[:, 2] * dj[:, 2]
-        cop = np.flatnonzero(np.abs(dot) <= sin_half)  # the exact coplanarity test
-        jj, ii = jj[cop], cur_ext[pos[cop]]
-        di, dj = b.d_i[ii], dj[cop]
-        c = di[:, 0] * dj[:, 0] + di[:, 1] * dj[:, 1] + di[:, 2] * dj[:, 2]
-        parts += _pair_samples(b, ii, jj, c, theta, labeller, static=False)
+        gx, gy, gz = djx.take(jj), djy.take(jj), djz.take(jj)
+        dot = nx.take(pos) * gx + ny.take(pos) * gy + nz.take(pos) * gz
+        coplanar = np.abs(dot) <= sin_half  # the exact test, applied to every candidate
+        c = dix.take(pos) * gx + diy.take(pos) * gy + diz.take(pos) * gz
+        sc1 = c < cos_t  # alpha > theta, with arccos itself near the boundary
+        band = np.flatnonzero(np.abs(c - cos_t) < _ARCCOS_BAND)
+        sc1[band] = np.arccos(np.clip(c[band], -1.0, 1.0)) > theta
+        # Scenario 1: (a x d_j).(d_i x d_j) = a.d_i - (a.d_j)(d_i.d_j) and |m|^2 = 1 - c^2,
+        # well conditioned since alpha > theta.
+        k1 = np.flatnonzero(coplanar & sc1)
+        p1, q1, c1 = pos[k1], jj[k1], c[k1]
+        aj1 = A_j.take(q1)
+        s = (ai_ext.take(p1) - aj1 * c1) / (1.0 - c1 * c1)
+        u = s * c1 - aj1
+        keep, label, w = labeller(s, u, b.r_j.take(q1))
+        kk = np.flatnonzero(keep)
+        parts.append(
+            (
+                b.idx_i.take(cur_ext.take(p1.take(kk))),
+                b.idx_j.take(q1.take(kk)),
+                np.zeros(len(kk), np.int8),
+                s.take(kk),
+                label.take(kk),
+                w.take(kk),
+                1,
+            )
+        )
+        k2 = np.flatnonzero(coplanar & ~sc1)
+        parts += _scenario2_samples(
+            b, cur_ext.take(pos[k2]), jj[k2], c[k2], theta, labeller, static=False
+        )
     return parts
 
 
@@ -437,5 +452,5 @@ def _static_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: in
         c = di[:, 0] * dj[:, 0] + di[:, 1] * dj[:, 1] + di[:, 2] * dj[:, 2]
         near = np.flatnonzero(c > np.cos(theta) - 1e-6)
         pair = near[np.arccos(np.clip(c[near], -1.0, 1.0)) <= theta]
-        parts += _pair_samples(b, ii[pair], jj[pair], c[pair], theta, labeller, static=True)
+        parts += _scenario2_samples(b, ii[pair], jj[pair], c[pair], theta, labeller, static=True)
     return parts
