@@ -1,0 +1,296 @@
+"""nuScenes MOS labels by the TOP paper's refinement rule (appendix), through the devkit.
+
+Per annotation (keyframe box): speed = horizontal norm of the devkit's ``box_velocity`` (central
+difference of the neighbouring annotations' centres; NaN when the instance has a single
+annotation, which makes the box unknown). Class-group thresholds (static below / moving above):
+human 0.375 / 0.6 m/s, cycle 0.375 / 1.0, vehicle 0.5 / 1.0; other movable objects (cones,
+barriers, debris, animals) use the human thresholds.
+
+* ``vehicle.moving`` / ``pedestrian.moving``: moving if speed > moving threshold, else unknown;
+* ``vehicle.stopped|parked``, ``pedestrian.standing|sitting_lying_down``, ``cycle.without_rider``:
+  static if speed < static threshold, else unknown;
+* any other attribute or none: speed alone (static below, moving above, unknown between).
+
+Per point, with lidarseg labels: a point inside a box (devkit ``points_in_box``) takes the box's
+state only if its lidarseg class is the box's category; object-class points outside a matching
+box and ``noise`` points are unknown; static lidarseg classes (flat.*, static.*,
+static_object.bicycle_rack) are static; ``vehicle.ego`` (31) points are moving when the ego speed
+(central difference of the neighbouring LiDAR sample_data ego poses) is > 1.0 m/s, static when
+< 0.5 m/s, unknown between. Without lidarseg: points inside a box take its state, points in the
+ego-vehicle footprint (:data:`EGO_BOX`, ego frame) are ego points, all others static.
+
+:func:`build_label_cache` writes the labels of every keyframe once (one ``.npz`` per scene,
+atomic, resumable) and returns statistics; the reader uses the cache when it is there.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from topmos.data.classes import (
+    EGO_THRESHOLDS,
+    GROUPS,
+    MOS_MOVING,
+    MOS_STATIC,
+    MOS_UNKNOWN,
+    NUSC_EGO_INDEX,
+    NUSC_LIDARSEG_NAMES,
+    SPEED_THRESHOLDS,
+    nusc_category_group,
+)
+
+#: bump when the rule changes: caches written by another rule are recomputed
+LABEL_RULE = "top-appendix-v1"
+
+MOVING_ATTRIBUTES = frozenset({"vehicle.moving", "pedestrian.moving"})
+STATIC_ATTRIBUTES = frozenset(
+    {
+        "vehicle.stopped",
+        "vehicle.parked",
+        "pedestrian.standing",
+        "pedestrian.sitting_lying_down",
+        "cycle.without_rider",
+    }
+)
+#: lidarseg indices that are static scene parts (flat.*, static.*, bicycle racks)
+STATIC_LIDARSEG = np.array(
+    [i for i, n in enumerate(NUSC_LIDARSEG_NAMES) if n.startswith(("flat.", "static"))], np.int64
+)
+#: ego footprint in the ego frame (x fwd from the rear axle, y left, z up from the ground), m:
+#: (xmin, xmax, ymin, ymax, zmin, zmax); used only when there are no lidarseg labels
+EGO_BOX = (-1.0, 3.4, -1.0, 1.0, -0.5, 2.3)
+
+
+def box_state(category: str, attributes: list[str], speed: float) -> int:
+    """MOS state (0/1/-1) of one annotation from its category, attribute names and speed (m/s)."""
+    group = nusc_category_group(category) or "human"
+    lo, hi = SPEED_THRESHOLDS[group]
+    if not np.isfinite(speed):
+        return MOS_UNKNOWN
+    if any(a in MOVING_ATTRIBUTES for a in attributes):
+        return MOS_MOVING if speed > hi else MOS_UNKNOWN
+    if any(a in STATIC_ATTRIBUTES for a in attributes):
+        return MOS_STATIC if speed < lo else MOS_UNKNOWN
+    if speed < lo:
+        return MOS_STATIC
+    return MOS_MOVING if speed > hi else MOS_UNKNOWN
+
+
+def speed_state(speed: float, thresholds: tuple[float, float]) -> int:
+    lo, hi = thresholds
+    if not np.isfinite(speed):
+        return MOS_UNKNOWN
+    return MOS_STATIC if speed < lo else MOS_MOVING if speed > hi else MOS_UNKNOWN
+
+
+def ego_speed(nusc: Any, sd_token: str) -> float:
+    """Horizontal ego speed (m/s) at a LiDAR sample_data from the neighbouring ego poses."""
+    sd = nusc.get("sample_data", sd_token)
+    first = sd["prev"] or sd_token
+    last = sd["next"] or sd_token
+    if first == last:
+        return float("nan")
+    a, b = nusc.get("sample_data", first), nusc.get("sample_data", last)
+    pa = np.asarray(nusc.get("ego_pose", a["ego_pose_token"])["translation"])
+    pb = np.asarray(nusc.get("ego_pose", b["ego_pose_token"])["translation"])
+    dt = (b["timestamp"] - a["timestamp"]) * 1e-6
+    return float(np.linalg.norm((pb - pa)[:2]) / dt) if dt > 0 else float("nan")
+
+
+@dataclass
+class KeyframeLabels:
+    """Labels of one keyframe (N points of its LiDAR file, in file order).
+
+    mos: (N,) int8; instance: (N,) int32 scene instance id (0 none); ego_mask: (N,) bool;
+    ann_tokens: (M,) annotation tokens; ann_state: (M,) int8; ann_speed: (M,) float64 m/s;
+    ego_speed: m/s.
+    """
+
+    mos: np.ndarray
+    instance: np.ndarray
+    ego_mask: np.ndarray
+    ann_tokens: list[str]
+    ann_state: np.ndarray
+    ann_speed: np.ndarray
+    ego_speed: float
+
+
+def keyframe_labels(
+    nusc: Any,
+    sd_token: str,
+    points: np.ndarray,
+    lidarseg: np.ndarray | None,
+    instance_ids: dict[str, int],
+    boxes: list[Any] | None = None,
+) -> KeyframeLabels:
+    """Apply the refinement rule to one keyframe.
+
+    points: (N, 3) LIDAR_TOP frame; lidarseg: (N,) uint8 32-class indices or None;
+    instance_ids: instance token -> scene instance id; boxes: devkit boxes in the sensor frame
+    (``nusc.get_sample_data(sd_token)[1]``), fetched when None.
+    """
+    from nuscenes.utils.geometry_utils import points_in_box
+
+    if boxes is None:
+        boxes = nusc.get_sample_data(sd_token)[1]
+    n = len(points)
+    mos = np.full(n, MOS_UNKNOWN, np.int8)
+    instance = np.zeros(n, np.int32)
+    assigned = np.zeros(n, bool)
+    v_ego = ego_speed(nusc, sd_token)
+    ego_state = speed_state(v_ego, EGO_THRESHOLDS)
+    if lidarseg is not None:
+        ego_mask = lidarseg == NUSC_EGO_INDEX
+        mos[np.isin(lidarseg, STATIC_LIDARSEG)] = MOS_STATIC
+    else:
+        cs = nusc.get(
+            "calibrated_sensor", nusc.get("sample_data", sd_token)["calibrated_sensor_token"]
+        )
+        from pyquaternion import Quaternion
+
+        p_ego = points.astype(np.float64) @ Quaternion(
+            cs["rotation"]
+        ).rotation_matrix.T + np.asarray(cs["translation"])
+        x0, x1, y0, y1, z0, z1 = EGO_BOX
+        ego_mask = (
+            (p_ego[:, 0] >= x0) & (p_ego[:, 0] <= x1) & (p_ego[:, 1] >= y0) & (p_ego[:, 1] <= y1)
+            & (p_ego[:, 2] >= z0) & (p_ego[:, 2] <= z1)
+        )  # fmt: skip
+        mos[:] = MOS_STATIC
+    mos[ego_mask] = ego_state
+    cat_index = {name: i for i, name in enumerate(NUSC_LIDARSEG_NAMES)}
+    pts_t = points.T.astype(np.float64)
+    tokens, states, speeds = [], [], []
+    for box in boxes:
+        ann = nusc.get("sample_annotation", box.token)
+        attrs = [nusc.get("attribute", t)["name"] for t in ann["attribute_tokens"]]
+        speed = float(np.linalg.norm(nusc.box_velocity(box.token)[:2]))
+        state = box_state(box.name, attrs, speed)
+        tokens.append(box.token)
+        states.append(state)
+        speeds.append(speed)
+        inside = points_in_box(box, pts_t) & ~assigned & ~ego_mask
+        if lidarseg is not None:
+            inside &= lidarseg == cat_index.get(box.name, -1)
+        mos[inside] = state
+        instance[inside] = instance_ids.get(ann["instance_token"], 0)
+        assigned |= inside
+    return KeyframeLabels(
+        mos=mos,
+        instance=instance,
+        ego_mask=ego_mask,
+        ann_tokens=tokens,
+        ann_state=np.asarray(states, np.int8),
+        ann_speed=np.asarray(speeds, np.float64),
+        ego_speed=v_ego,
+    )
+
+
+# --- cache ---------------------------------------------------------------------------------------
+def default_cache_dir(dataroot: Path, version: str) -> Path:
+    return Path(dataroot) / "topmos_labels" / version
+
+
+def save_scene_labels(path: Path, labels: dict[str, KeyframeLabels]) -> None:
+    """Write one scene's keyframe labels atomically (``path`` ends with .npz)."""
+    arrays: dict[str, np.ndarray] = {"rule": np.array(LABEL_RULE)}
+    for tok, lab in labels.items():
+        arrays[f"{tok}/mos"] = lab.mos
+        arrays[f"{tok}/instance"] = lab.instance
+        arrays[f"{tok}/ego_mask"] = lab.ego_mask
+        arrays[f"{tok}/ann_tokens"] = np.asarray(lab.ann_tokens, dtype="U64")
+        arrays[f"{tok}/ann_state"] = lab.ann_state
+        arrays[f"{tok}/ann_speed"] = lab.ann_speed
+        arrays[f"{tok}/ego_speed"] = np.array(lab.ego_speed)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp.npz")
+    np.savez_compressed(tmp, **arrays)
+    os.replace(tmp, path)
+
+
+def load_scene_labels(path: Path) -> dict[str, KeyframeLabels] | None:
+    """A scene's cached labels, or None when absent or written by another rule version."""
+    if not path.is_file():
+        return None
+    with np.load(path, allow_pickle=False) as z:
+        if "rule" not in z.files or str(z["rule"]) != LABEL_RULE:
+            return None
+        toks = sorted({k.split("/")[0] for k in z.files if "/" in k})
+        return {
+            t: KeyframeLabels(
+                mos=z[f"{t}/mos"],
+                instance=z[f"{t}/instance"],
+                ego_mask=z[f"{t}/ego_mask"],
+                ann_tokens=[str(s) for s in z[f"{t}/ann_tokens"]],
+                ann_state=z[f"{t}/ann_state"],
+                ann_speed=z[f"{t}/ann_speed"],
+                ego_speed=float(z[f"{t}/ego_speed"]),
+            )
+            for t in toks
+        }
+
+
+def build_label_cache(
+    dataroot: Path | str,
+    version: str = "v1.0-mini",
+    cache_dir: Path | str | None = None,
+    force: bool = False,
+    progress: bool = True,
+) -> dict[str, Any]:
+    """Compute and cache the MOS labels of every keyframe of every scene; returns statistics.
+
+    Scenes already cached with the current rule are skipped (resumable) unless ``force``.
+    Statistics: points per MOS state, ego points, annotations per (group, state), per scene.
+    Also written to ``<cache_dir>/stats.json``.
+    """
+    from topmos.data.readers.nuscenes import NuScenesDataset
+
+    ds = NuScenesDataset(dataroot, version=version, label_cache=cache_dir)
+    out_dir = ds.label_cache
+    stats: dict[str, Any] = {
+        "version": version,
+        "rule": LABEL_RULE,
+        "keyframes": 0,
+        "points": {"static": 0, "moving": 0, "unknown": 0},
+        "ego_points": 0,
+        "annotations": {g: {"static": 0, "moving": 0, "unknown": 0} for g in GROUPS},
+        "scenes": {},
+    }
+    names = ds.sequence_names()
+    from rich.progress import Progress
+
+    with Progress(disable=not progress, transient=True) as bar:
+        task = bar.add_task("nuScenes MOS labels", total=len(names))
+        for name in names:
+            seq = ds.sequence(name)
+            path = out_dir / f"{name}.npz"
+            labels = None if force else load_scene_labels(path)
+            if labels is None or set(labels) != set(seq.sd_tokens):
+                labels = {tok: seq.compute_labels(i) for i, tok in enumerate(seq.sd_tokens)}
+                save_scene_labels(path, labels)
+            sc = {"keyframes": len(labels), "moving": 0, "static": 0, "unknown": 0, "ego": 0}
+            for lab in labels.values():
+                for key, val in (("static", 0), ("moving", 1), ("unknown", -1)):
+                    c = int((lab.mos == val).sum())
+                    stats["points"][key] += c
+                    sc[key] += c
+                sc["ego"] += int(lab.ego_mask.sum())
+                for tok, st in zip(lab.ann_tokens, lab.ann_state, strict=True):
+                    cat = ds.nusc.get("sample_annotation", tok)["category_name"]
+                    group = nusc_category_group(cat) or "human"
+                    key = {0: "static", 1: "moving", -1: "unknown"}[int(st)]
+                    stats["annotations"][group][key] += 1
+            stats["keyframes"] += sc["keyframes"]
+            stats["ego_points"] += sc["ego"]
+            stats["scenes"][name] = sc
+            bar.advance(task)
+    tmp = out_dir / "stats.json.tmp"
+    tmp.write_text(json.dumps(stats, indent=1))
+    os.replace(tmp, out_dir / "stats.json")
+    return stats

@@ -1,0 +1,100 @@
+"""The dataset registry: one entry per on-disk format, and auto-detection from a folder.
+
+``open_dataset(path)`` looks at the folder and picks the reader whose ``detect`` accepts it
+(checked in the order of :data:`READERS`), or uses ``kind`` when given. Adding a dataset is one
+entry in :data:`READERS`: a detection function and a factory taking ``(root, **options)``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from topmos.data.readers import Dataset, DatasetError
+
+
+@dataclass(frozen=True)
+class ReaderEntry:
+    """detect(root) -> bool; open(root, **options) -> Dataset; describe: what it expects."""
+
+    detect: Callable[[Path], bool]
+    open: Callable[..., Dataset]
+    describe: str
+
+
+def _open_kitti(root: Path, **options: Any) -> Dataset:
+    from topmos.data.readers.kitti import KittiDataset
+
+    return KittiDataset(root, **options)
+
+
+def _open_nuscenes(root: Path, **options: Any) -> Dataset:
+    from topmos.data.readers.nuscenes import NuScenesDataset
+
+    return NuScenesDataset(root, **options)
+
+
+def _open_custom(root: Path, **options: Any) -> Dataset:
+    from topmos.data.readers.custom import CustomDataset
+
+    return CustomDataset(root, **options)
+
+
+def _detect_kitti(root: Path) -> bool:
+    seq = root / "sequences"
+    return seq.is_dir() and any((p / "velodyne").is_dir() for p in seq.iterdir())
+
+
+def _detect_nuscenes(root: Path) -> bool:
+    versions = [p for p in root.glob("v1.0-*") if p.is_dir()]
+    return bool(versions) or ((root / "samples").is_dir() and (root / "sweeps").is_dir())
+
+
+def _detect_custom(root: Path) -> bool:
+    from topmos.data.readers.custom import find_scan_folders
+
+    return bool(find_scan_folders(root))
+
+
+#: name -> reader; order = detection priority
+READERS: dict[str, ReaderEntry] = {
+    "kitti": ReaderEntry(_detect_kitti, _open_kitti, "sequences/XX/velodyne/*.bin"),
+    "nuscenes": ReaderEntry(
+        _detect_nuscenes, _open_nuscenes, "v1.0-*/ tables (+ samples/, sweeps/)"
+    ),
+    "custom": ReaderEntry(
+        _detect_custom, _open_custom, "scan files (.bin/.pcd/.ply/.npy) directly or in subfolders"
+    ),
+}
+
+
+def detect_kind(path: Path | str) -> str:
+    """The registry name of the dataset in ``path``; raises DatasetError if none matches."""
+    root = Path(path)
+    if not root.exists():
+        raise DatasetError(f"{root}: no such folder")
+    if not root.is_dir():
+        raise DatasetError(f"{root}: not a folder (give the dataset's root folder)")
+    for name, entry in READERS.items():
+        if entry.detect(root):
+            return name
+    expected = "; ".join(f"{k}: {e.describe}" for k, e in READERS.items())
+    raise DatasetError(f"{root}: not a recognised dataset folder (looked for {expected})")
+
+
+def open_dataset(path: Path | str, kind: str | None = None, **options: Any) -> Dataset:
+    """Open the dataset in ``path`` (auto-detected unless ``kind`` is given).
+
+    options go to the reader: kitti ``splits``, ``beam_divergence``; nuscenes ``version``,
+    ``label_cache``, ``lidarseg``; custom ``poses``, ``beam_divergence``, ``scan_period``.
+    """
+    root = Path(path)
+    if kind is None:
+        kind = detect_kind(root)
+    if kind not in READERS:
+        raise DatasetError(f"{root}: unknown dataset kind {kind!r}; known: {', '.join(READERS)}")
+    if not root.is_dir():
+        raise DatasetError(f"{root}: no such folder")
+    return READERS[kind].open(root, **options)

@@ -1,0 +1,192 @@
+"""The 4D sample builder: the scans around one keyframe, all in the current scan's sensor frame.
+
+For scan index ``k`` of a sequence, :class:`SampleBuilder` returns a :class:`Sample4D` with
+
+* ``current``: scan ``k`` cropped to the bounded area, in its own sensor frame, with its labels,
+  ego mask and boxes (unchanged, the boxes are not cropped);
+* the encoder input: the ``n_input`` scans ``k, k - s, ..., k - (n_input - 1) s`` (``s`` =
+  ``stride``) stacked as ``input_points`` (M, 3) float32 with ``input_time`` (M,) int16 =
+  0 for the current scan, -1, -2, ... for earlier ones (in units of ``stride`` scan steps). The
+  first ``len(current)`` rows are exactly ``current.points`` in the same order;
+* ``adjacent``: the ``n_past`` scans before and ``n_future`` scans after ``k`` (same stride) with
+  their sensor origins in the current frame: the pre-training targets.
+
+Cropping: every scan is first filtered by ``min_range`` around *its own* sensor (this removes each
+scan's own ego returns), then transformed into the current frame and cropped to ``crop`` =
+((xmin, xmax), (ymin, ymax), (zmin, zmax)) in the current sensor frame (bounds inclusive).
+
+Sequence ends: scans that would fall before the first or after the last scan are simply absent, so
+near the ends ``input_time`` has fewer distinct values and ``adjacent`` is shorter. Nothing is
+padded or repeated.
+
+Loaded scans are kept in an LRU cache (per builder, i.e. per sequence), so iterating a sequence in
+order loads each scan once.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from dataclasses import dataclass
+
+import numpy as np
+
+from topmos.data.scan import Scan, Sequence
+
+Crop = tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
+DEFAULT_CROP: Crop = ((-70.0, 70.0), (-70.0, 70.0), (-4.5, 4.5))
+
+
+@dataclass
+class AdjacentScan:
+    """A past or future scan expressed in the current sensor frame.
+
+    points: (Nj, 3) float32, current sensor frame.
+    origin: (3,) float64, the adjacent scan's sensor position in the current frame.
+    offset: scan offset from the current one in stride steps (-n_past..-1, 1..n_future).
+    time: seconds relative to the current scan (negative in the past).
+    """
+
+    points: np.ndarray
+    origin: np.ndarray
+    offset: int
+    time: float
+
+
+@dataclass
+class Sample4D:
+    """One 4D training/inference sample around scan ``index`` of ``sequence`` (see module doc)."""
+
+    sequence: str
+    index: int
+    current: Scan
+    input_points: np.ndarray
+    input_time: np.ndarray
+    adjacent: list[AdjacentScan]
+
+    @property
+    def n_current(self) -> int:
+        return len(self.current)
+
+
+def crop_mask(points: np.ndarray, crop: Crop | None) -> np.ndarray:
+    """(N,) bool: points (N, 3) inside the axis-aligned ``crop`` box (inclusive)."""
+    if crop is None:
+        return np.ones(len(points), bool)
+    (x0, x1), (y0, y1), (z0, z1) = crop
+    x, y, z = points[:, 0], points[:, 1], points[:, 2]
+    return (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (z >= z0) & (z <= z1)
+
+
+class SampleBuilder:
+    """Builds :class:`Sample4D` objects for every scan index of one sequence.
+
+    sequence: any :class:`~topmos.data.scan.Sequence`.
+    n_input: scans in the encoder input, the current one included (paper: 6).
+    n_past / n_future: adjacent scans before / after the current one (paper: 6 / 6).
+    stride: scan step between consecutive used scans (nuScenes keyframes: 1; KITTI 10 Hz: 5 -> 2 Hz).
+    crop: bounded area in the current sensor frame, or None for no crop.
+    min_range: drop points closer than this (m) to their own sensor.
+    cache_size: loaded scans kept (default: enough for an in-order sweep to load each scan once).
+    """
+
+    def __init__(
+        self,
+        sequence: Sequence,
+        n_input: int = 6,
+        n_past: int = 6,
+        n_future: int = 6,
+        stride: int = 1,
+        crop: Crop | None = DEFAULT_CROP,
+        min_range: float = 0.0,
+        cache_size: int | None = None,
+    ):
+        if n_input < 1:
+            raise ValueError(f"n_input must be >= 1, got {n_input}")
+        if n_past < 0 or n_future < 0:
+            raise ValueError(f"n_past/n_future must be >= 0, got {n_past}/{n_future}")
+        if stride < 1:
+            raise ValueError(f"stride must be >= 1, got {stride}")
+        self.sequence = sequence
+        self.n_input, self.n_past, self.n_future = n_input, n_past, n_future
+        self.stride = stride
+        self.crop = crop
+        self.min_range = float(min_range)
+        window = max(n_input - 1, n_past) + n_future + 1
+        self.cache_size = cache_size if cache_size is not None else window + 1
+        self._cache: OrderedDict[int, tuple[Scan, np.ndarray]] = OrderedDict()
+        self._poses = sequence.poses()
+        self._times = sequence.timestamps()
+        self.loads = 0  # number of scans read from the sequence (for tests / benchmarks)
+
+    def __len__(self) -> int:
+        return len(self.sequence)
+
+    def _scan(self, i: int) -> tuple[Scan, np.ndarray]:
+        """Scan ``i`` and its min-range mask (cached)."""
+        hit = self._cache.get(i)
+        if hit is not None:
+            self._cache.move_to_end(i)
+            return hit
+        scan = self.sequence[i]
+        self.loads += 1
+        if self.min_range > 0:
+            keep = np.einsum("ij,ij->i", scan.points, scan.points) >= self.min_range**2
+        else:
+            keep = np.ones(len(scan), bool)
+        self._cache[i] = (scan, keep)
+        while len(self._cache) > self.cache_size:
+            self._cache.popitem(last=False)
+        return scan, keep
+
+    def _in_current(self, j: int, cur_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Points of scan j (min-range filtered) in the current frame and that scan's origin."""
+        scan, keep = self._scan(j)
+        T = cur_inv @ self._poses[j]  # sensor j -> current sensor
+        pts = scan.points[keep] if not keep.all() else scan.points
+        R = T[:3, :3].astype(np.float32)
+        t = T[:3, 3].astype(np.float32)
+        out = pts @ R.T + t
+        return out[crop_mask(out, self.crop)], T[:3, 3].copy()
+
+    def __getitem__(self, k: int) -> Sample4D:
+        n = len(self)
+        if k < 0:
+            k += n
+        if not 0 <= k < n:
+            raise IndexError(
+                f"sequence {self.sequence.name!r}: sample {k} out of range (0..{n - 1})"
+            )
+        scan, keep = self._scan(k)
+        current = scan.select(keep & crop_mask(scan.points, self.crop))
+        cur_inv = np.linalg.inv(self._poses[k])
+
+        parts = [current.points]
+        times = [np.zeros(len(current), np.int16)]
+        for t in range(1, self.n_input):
+            j = k - t * self.stride
+            if j < 0:
+                break
+            pts, _ = self._in_current(j, cur_inv)
+            parts.append(pts)
+            times.append(np.full(len(pts), -t, np.int16))
+
+        adjacent: list[AdjacentScan] = []
+        for off in [*range(-self.n_past, 0), *range(1, self.n_future + 1)]:
+            j = k + off * self.stride
+            if not 0 <= j < n:
+                continue
+            pts, origin = self._in_current(j, cur_inv)
+            adjacent.append(AdjacentScan(pts, origin, off, float(self._times[j] - self._times[k])))
+
+        return Sample4D(
+            sequence=self.sequence.name,
+            index=k,
+            current=current,
+            input_points=np.ascontiguousarray(np.concatenate(parts), dtype=np.float32),
+            input_time=np.concatenate(times),
+            adjacent=adjacent,
+        )
+
+    def __iter__(self):
+        for k in range(len(self)):
+            yield self[k]

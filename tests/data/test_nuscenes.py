@@ -1,0 +1,170 @@
+import numpy as np
+import pytest
+from readers_synth import make_sequence
+
+pytest.importorskip("nuscenes")
+
+from nuscenes.nuscenes import NuScenes  # noqa: E402
+from nuscenes.utils.geometry_utils import points_in_box  # noqa: E402
+from typer.testing import CliRunner  # noqa: E402
+
+from topmos.data.classes import MOS_MOVING, MOS_STATIC, MOS_UNKNOWN, Cls  # noqa: E402
+from topmos.data.readers import nuscenes_labels as nl  # noqa: E402
+from topmos.data.readers.nuscenes import NuScenesDataset  # noqa: E402
+from topmos.data.writers.nuscenes import rotation_to_quaternion, write_nuscenes  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def nus(tmp_path_factory):
+    root = tmp_path_factory.mktemp("nus")
+    driving = make_sequence(n_scans=31, ego_speed=5.0, seed=0)
+    parked = make_sequence(n_scans=21, ego_speed=0.0, seed=1)
+    write_nuscenes([driving, parked], root, version="v1.0-mini")
+    return root, driving, parked, NuScenesDataset(root, version="v1.0-mini")
+
+
+def test_unmodified_devkit_loads_the_dataset(nus):
+    root, driving, _, _ = nus
+    nusc = NuScenes(version="v1.0-mini", dataroot=str(root), verbose=False)
+    assert [s["name"] for s in nusc.scene] == ["scene-0061", "scene-0103"]
+    scene = nusc.scene[0]
+    assert scene["nbr_samples"] == 4
+    sample = nusc.get("sample", scene["first_sample_token"])
+    sample = nusc.get("sample", sample["next"])  # keyframe 1 = simulated scan 10
+    sd = sample["data"]["LIDAR_TOP"]
+    path, boxes, _ = nusc.get_sample_data(sd)
+    pts = np.fromfile(path, np.float32).reshape(-1, 5)
+    assert np.array_equal(pts[:, :3], driving[10].points)
+    cars = []
+    for ann in sample["anns"]:
+        rec = nusc.get("sample_annotation", ann)
+        assert rec["num_lidar_pts"] == 144 or rec["category_name"] != "vehicle.car"
+        if rec["category_name"] == "vehicle.car":
+            cars.append(nusc.box_velocity(ann)[:2])
+    # driving car: 6 m/s along world x (the central difference is exact); parked car: 0
+    cars.sort(key=lambda v: -v[0])
+    np.testing.assert_allclose(cars, [[6.0, 0.0], [0.0, 0.0]], atol=1e-6)
+    # devkit points_in_box on sensor-frame boxes finds each object's own points
+    scan = driving[10]
+    for box in boxes:
+        inside = points_in_box(box, scan.points.T.astype(np.float64))
+        insts = np.unique(scan.instance[inside])
+        assert len(insts) == 1 and insts[0] > 0
+
+
+def test_reader_gives_the_labels_the_world_knew(nus):
+    _, driving, parked, ds = nus
+    seq = ds.sequence("scene-0061")
+    assert len(seq) == 4 and seq.beam_divergence == 0.003
+    np.testing.assert_allclose(seq.poses(), driving.poses()[::10], atol=1e-9)
+    for k in range(len(seq)):
+        a, b = seq[k], driving[10 * k]
+        assert np.array_equal(a.points, b.points)
+        # includes: moving car, pedestrian 1.4 m/s moving, hesitating pedestrian unknown,
+        # parked car / bicycle static, road static, ego points moving (ego drives at 5 m/s)
+        assert np.array_equal(a.mos, b.mos)
+        assert np.array_equal(a.ego_mask, b.ego_mask)
+        assert np.array_equal(a.instance, b.instance)
+        assert np.array_equal(a.semantic[~b.ego_mask], b.semantic[~b.ego_mask])
+        assert (a.mos[a.instance == 4] == MOS_UNKNOWN).all() and (a.instance == 4).any()
+        assert (a.mos[a.ego_mask] == MOS_MOVING).all()
+        np.testing.assert_allclose(a.boxes.center, b.boxes.center, atol=1e-6)
+        np.testing.assert_allclose(np.cos(a.boxes.yaw - b.boxes.yaw), 1.0, atol=1e-9)
+        np.testing.assert_allclose(a.boxes.size, b.boxes.size, atol=1e-9)
+        assert np.array_equal(a.boxes.moving, b.boxes.moving)
+        np.testing.assert_allclose(a.boxes.velocity, b.boxes.velocity, atol=1e-6)
+        assert a.extras["semantic16"][a.semantic == Cls.CAR].tolist() == [4] * int(
+            (a.semantic == Cls.CAR).sum()
+        )
+    still = ds.sequence("scene-0103")[1]
+    assert still.ego_mask.any() and (still.mos[still.ego_mask] == MOS_STATIC).all()
+    assert np.array_equal(still.mos, parked[10].mos)
+
+
+def test_splits_are_settings(nus):
+    _, _, _, ds = nus
+    assert ds.split_names() == ["mini_train", "mini_val"]
+    assert [s.name for s in ds.sequences("mini_train")] == ["scene-0061"]
+    assert [s.name for s in ds.sequences("mini_val")] == ["scene-0103"]
+
+
+@pytest.mark.parametrize(
+    "cat,attrs,speed,expect",
+    [
+        ("vehicle.car", ["vehicle.moving"], 1.2, MOS_MOVING),
+        ("vehicle.car", ["vehicle.moving"], 0.8, MOS_UNKNOWN),  # moving attr needs > 1.0
+        ("vehicle.car", ["vehicle.moving"], 0.2, MOS_UNKNOWN),
+        ("vehicle.car", ["vehicle.parked"], 0.4, MOS_STATIC),
+        ("vehicle.car", ["vehicle.stopped"], 0.7, MOS_UNKNOWN),  # static attr needs < 0.5
+        ("vehicle.car", ["vehicle.parked"], 3.0, MOS_UNKNOWN),
+        ("vehicle.car", [], 0.7, MOS_UNKNOWN),
+        ("vehicle.car", [], 1.1, MOS_MOVING),
+        ("human.pedestrian.adult", ["pedestrian.moving"], 0.65, MOS_MOVING),
+        ("human.pedestrian.adult", ["pedestrian.moving"], 0.55, MOS_UNKNOWN),
+        ("human.pedestrian.adult", ["pedestrian.standing"], 0.3, MOS_STATIC),
+        ("human.pedestrian.adult", ["pedestrian.sitting_lying_down"], 0.4, MOS_UNKNOWN),
+        ("vehicle.bicycle", ["cycle.with_rider"], 0.9, MOS_UNKNOWN),  # speed alone, cycle band
+        ("vehicle.bicycle", ["cycle.with_rider"], 1.1, MOS_MOVING),
+        ("vehicle.bicycle", ["cycle.without_rider"], 0.3, MOS_STATIC),
+        ("vehicle.motorcycle", ["cycle.without_rider"], 0.5, MOS_UNKNOWN),
+        ("movable_object.trafficcone", [], 0.5, MOS_UNKNOWN),  # human thresholds
+        ("movable_object.trafficcone", [], 0.3, MOS_STATIC),
+        ("animal", [], 0.7, MOS_MOVING),
+        ("vehicle.car", ["vehicle.parked"], float("nan"), MOS_UNKNOWN),
+    ],
+)
+def test_box_state_rule(cat, attrs, speed, expect):
+    assert nl.box_state(cat, attrs, speed) == expect
+
+
+def test_lidarseg_class_must_match_the_box(nus):
+    _, driving, _, ds = nus
+    seq = ds.sequence("scene-0061")
+    cloud, seg, _ = seq._points(1)
+    seg = seg.copy()
+    car = driving[10].instance == 1
+    seg[np.flatnonzero(car)[:5]] = 2  # relabel 5 moving-car points as pedestrian
+    lab = nl.keyframe_labels(ds.nusc, seq.sd_tokens[1], cloud[:, :3], seg, seq.instance_ids)
+    idx = np.flatnonzero(car)
+    assert (lab.mos[idx[:5]] == MOS_UNKNOWN).all() and (lab.instance[idx[:5]] == 0).all()
+    assert (lab.mos[idx[5:]] == MOS_MOVING).all()
+    # without lidarseg: in-box points take the box state; the ego footprint gives the ego points
+    lab2 = nl.keyframe_labels(ds.nusc, seq.sd_tokens[1], cloud[:, :3], None, seq.instance_ids)
+    assert np.array_equal(lab2.ego_mask, driving[10].ego_mask)
+    assert np.array_equal(lab2.mos, driving[10].mos)
+
+
+def test_label_cache_command_and_reuse(nus, tmp_path, monkeypatch):
+    root, driving, _, _ = nus
+    from topmos.cli.app import app
+
+    cache = tmp_path / "cache"
+    res = CliRunner().invoke(
+        app, ["labels", "nuscenes", str(root), "--version", "v1.0-mini", "--cache", str(cache)]
+    )
+    assert res.exit_code == 0, res.output
+    assert "moving" in res.output
+    assert (cache / "scene-0061.npz").is_file() and (cache / "stats.json").is_file()
+    stats = nl.build_label_cache(root, "v1.0-mini", cache, progress=False)
+    expect_moving = sum(int((driving[i].mos == 1).sum()) for i in (0, 10, 20, 30))
+    assert stats["scenes"]["scene-0061"]["moving"] == expect_moving
+    assert stats["annotations"]["human"]["unknown"] == 4 + 3  # hesitating pedestrian per keyframe
+    # the reader now takes labels from the cache, never recomputing them
+    monkeypatch.setattr(
+        "topmos.data.readers.nuscenes.keyframe_labels",
+        lambda *a, **k: (_ for _ in ()).throw(AssertionError("recomputed")),
+    )
+    ds = NuScenesDataset(root, version="v1.0-mini", label_cache=cache)
+    assert np.array_equal(ds.sequence("scene-0061")[2].mos, driving[20].mos)
+
+
+def test_quaternion_round_trip():
+    from pyquaternion import Quaternion
+
+    rng = np.random.default_rng(3)
+    for _ in range(20):
+        q = rng.normal(size=4)
+        R = Quaternion(q / np.linalg.norm(q)).rotation_matrix
+        np.testing.assert_allclose(
+            Quaternion(rotation_to_quaternion(R)).rotation_matrix, R, atol=1e-12
+        )
