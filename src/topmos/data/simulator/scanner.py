@@ -1,0 +1,349 @@
+"""Scanning the synthetic street with a spinning LiDAR: one :class:`~topmos.data.scan.Scan` per
+sweep, with per-point class, instance, MOS label and ego mask, and the boxes of every object.
+
+Per sweep: agents are placed at their pose at the sweep's timestamp (points are therefore
+motion-compensated to the scan time, as both datasets deliver them); every ray of the
+elevation x azimuth grid is cast from the sensor origin against the ground height field, the
+static and dynamic primitives (broad phase by azimuth/elevation window) and the ego body; the
+nearest hit wins (occlusion). Then range noise, random drop-out, min/max range and a weak-return
+cut for dark far surfaces are applied.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+from topmos.data.classes import EGO_THRESHOLDS, MOS_MOVING, MOS_STATIC, MOS_UNKNOWN, Cls
+from topmos.data.scan import Boxes, InMemorySequence, Scan
+from topmos.data.sensors import SensorConfig, resolve_sensor
+from topmos.data.simulator.agents import PART_BOX, PART_CYL, Agents, ego_trajectory, generate_agents
+from topmos.data.simulator.world import (
+    REFLECTIVITY,
+    Ground,
+    StaticScene,
+    WorldConfig,
+    generate_static,
+)
+from topmos.geometry.raycast import (
+    box_corners,
+    cylinder_corners,
+    grid_candidates,
+    nearest_hits,
+    ray_box_pairs,
+    ray_cylinder_pairs,
+)
+
+#: reflectivity of painted lane markings
+MARKING_REFLECTIVITY = 0.75
+#: returns whose reflectivity x (1 - (r / max_range)^2) falls below this are lost (weak echo)
+WEAK_RETURN = 0.012
+
+
+def ego_mos_state(speed: float) -> int:
+    """MOS state of ego-body points from the ego speed (m/s), :data:`EGO_THRESHOLDS`."""
+    lo, hi = EGO_THRESHOLDS
+    if speed < lo:
+        return MOS_STATIC
+    if speed > hi:
+        return MOS_MOVING
+    return MOS_UNKNOWN
+
+
+@dataclass
+class SimWorld:
+    """Everything about one simulated sequence that does not change between sweeps."""
+
+    sensor: SensorConfig
+    cfg: WorldConfig
+    seed: int
+    t_grid: np.ndarray
+    ego_x: np.ndarray
+    ego_speed: np.ndarray
+    ego_lane_y: float
+    ground: Ground
+    static: StaticScene
+    agents: Agents
+
+    def ego_state(self, time: float) -> tuple[np.ndarray, float]:
+        """(4, 4) vehicle -> world pose and ego speed (m/s) at ``time``."""
+        x = float(np.interp(time, self.t_grid, self.ego_x))
+        v = float(np.interp(time, self.t_grid, self.ego_speed))
+        pitch = np.arctan(self.ground.slope)
+        T = np.eye(4)
+        c, s = np.cos(pitch), np.sin(pitch)
+        T[:3, :3] = [[c, 0.0, -s], [0.0, 1.0, 0.0], [s, 0.0, c]]  # nose up on an uphill slope
+        T[:3, 3] = [x, self.ego_lane_y, self.ground.slope * x]
+        return T, v
+
+
+def build_world(sensor: SensorConfig, n_scans: int, seed: int, cfg: WorldConfig) -> SimWorld:
+    """Generate the street, the agents and the ego trajectory for ``n_scans`` sweeps."""
+    rng = np.random.default_rng([seed, 0])
+    duration = (n_scans - 1) * sensor.scan_period
+    dt = min(0.02, sensor.scan_period / 2)
+    t_grid = np.arange(int(np.ceil(duration / dt)) + 2) * dt
+    lane_y = -0.5 * cfg.lane_width
+    slope = float(rng.uniform(-cfg.max_slope, cfg.max_slope))
+    ego_x, ego_v = ego_trajectory(cfg, rng, t_grid, lane_y)
+    margin = min(sensor.max_range, 100.0) + 10.0
+    x_min, x_max = float(ego_x.min()) - margin, float(ego_x.max()) + margin
+    cross = []
+    xc = x_min + rng.uniform(10.0, max(cfg.cross_street_spacing, 10.0))
+    while cfg.cross_street_spacing > 0 and xc < x_max:
+        cross.append(xc)
+        xc += cfg.cross_street_spacing * rng.uniform(0.8, 1.2)
+    ground = Ground(cfg, slope, np.array(cross))
+    static = generate_static(cfg, rng, x_min, x_max, ground)
+    agents = generate_agents(cfg, rng, t_grid, x_min, x_max, ground, lane_y)
+    return SimWorld(sensor, cfg, seed, t_grid, ego_x, ego_v, lane_y, ground, static, agents)
+
+
+class _Caster:
+    """Ray casting of one sensor against one world (holds per-sequence caches)."""
+
+    def __init__(self, w: SimWorld):
+        self.w = w
+        s = w.sensor
+        self.el = s.elevations_sorted_rad()
+        self.n_b, self.n_c = len(self.el), s.azimuth_steps
+        self.dirs_s = s.ray_directions()  # (R, 3) sensor frame
+        self.T_vs = s.sensor_to_vehicle()
+        st = w.static
+        self.st_box_corners = box_corners(st.box_center, st.box_half, st.box_yaw)
+        self.st_cyl_corners = cylinder_corners(st.cyl_xy, st.cyl_radius, st.cyl_z0, st.cyl_z1)
+        self.st_box_reach = np.linalg.norm(st.box_half[:, :2], axis=1)
+        self.st_cyl_reach = st.cyl_radius
+        self.t_ego = self._cast_ego_body()
+        rng = np.random.default_rng([w.seed, 2])
+        lo, hi = REFLECTIVITY[Cls.EGO]
+        self.ego_refl = float(rng.uniform(lo, hi))
+
+    def _cast_ego_body(self) -> np.ndarray:
+        """(R,) range of every ray to the ego body (inf: misses); identical for all sweeps."""
+        cx, length, width, top = self.w.sensor.ego_body
+        center = np.array([[cx, 0.0, (top + 0.3) / 2]])
+        half = np.array([[length / 2, width / 2, (top - 0.3) / 2]])
+        corners_v = box_corners(center, half, np.zeros(1))
+        R, o = self.T_vs[:3, :3], self.T_vs[:3, 3]
+        corners_s = (corners_v - o) @ R  # vehicle -> sensor
+        ray, prim = grid_candidates(corners_s, self.el, self.n_c)
+        t = ray_box_pairs(o, self.dirs_s[ray] @ R.T, center[prim], half[prim], np.zeros(len(ray)))
+        out = np.full(len(self.dirs_s), np.inf)
+        np.minimum.at(out, ray, t)
+        return out
+
+    def scan(self, index: int, time: float, name: str) -> Scan:
+        w, s = self.w, self.w.sensor
+        T_wv, ego_v = w.ego_state(time)
+        pose = T_wv @ self.T_vs
+        R, o = pose[:3, :3], pose[:3, 3]
+        dirs_w = self.dirs_s @ R.T
+        reach = s.max_range + 1.0
+
+        # --- primitives of this sweep: static ones in range + the agents' parts at time ---
+        st = w.static
+        ag = w.agents
+        state = ag.state(time, w.ground)
+        kb = ag.part_kind == PART_BOX
+        kc = ag.part_kind == PART_CYL
+        pa = ag.part_agent
+        cy, sy = np.cos(state.yaw[pa]), np.sin(state.yaw[pa])
+        px = state.x[pa] + cy * ag.part_off[:, 0] - sy * ag.part_off[:, 1]
+        py = state.y[pa] + sy * ag.part_off[:, 0] + cy * ag.part_off[:, 1]
+        pz0 = state.z[pa] + ag.part_z[:, 0]
+        pz1 = state.z[pa] + ag.part_z[:, 1]
+
+        sb = (
+            np.hypot(st.box_center[:, 0] - o[0], st.box_center[:, 1] - o[1]) - self.st_box_reach
+            < reach
+        )
+        sc = np.hypot(st.cyl_xy[:, 0] - o[0], st.cyl_xy[:, 1] - o[1]) - self.st_cyl_reach < reach
+        ab = kb & (np.hypot(px - o[0], py - o[1]) < reach + 6.0)
+        ac = kc & (np.hypot(px - o[0], py - o[1]) < reach + 1.0)
+
+        b_center = np.concatenate(
+            [st.box_center[sb], np.column_stack([px[ab], py[ab], (pz0[ab] + pz1[ab]) / 2])]
+        )
+        b_half = np.concatenate(
+            [st.box_half[sb], np.column_stack([ag.part_half[ab], (pz1[ab] - pz0[ab]) / 2])]
+        )
+        b_yaw = np.concatenate([st.box_yaw[sb], state.yaw[pa[ab]]])
+        c_xy = np.concatenate([st.cyl_xy[sc], np.column_stack([px[ac], py[ac]])])
+        c_r = np.concatenate([st.cyl_radius[sc], ag.part_half[ac, 0]])
+        c_z0 = np.concatenate([st.cyl_z0[sc], pz0[ac]])
+        c_z1 = np.concatenate([st.cyl_z1[sc], pz1[ac]])
+
+        # per-primitive labels: static stuff has instance 0 and is static
+        n_sb, n_sc = int(sb.sum()), int(sc.sum())
+        agent_of = np.concatenate([np.full(n_sb, -1), pa[ab], np.full(n_sc, -1), pa[ac]])
+        is_agent = agent_of >= 0
+        ai = np.where(is_agent, agent_of, 0)
+        lab_cls = np.concatenate([st.box_cls[sb], ag.cls[pa[ab]], st.cyl_cls[sc], ag.cls[pa[ac]]])
+        lab_refl = np.concatenate(
+            [st.box_refl[sb], ag.refl[pa[ab]], st.cyl_refl[sc], ag.refl[pa[ac]]]
+        )
+        lab_inst = np.where(is_agent, ag.instance[ai] if len(ag) else 0, 0).astype(np.int32)
+        lab_mos = np.where(is_agent, state.mos[ai] if len(ag) else 0, MOS_STATIC).astype(np.int8)
+
+        # --- broad phase in the sensor frame, exact tests in the world frame ---
+        corners_b = np.concatenate(
+            [self.st_box_corners[sb], box_corners(b_center[n_sb:], b_half[n_sb:], b_yaw[n_sb:])]
+        )
+        corners_c = np.concatenate(
+            [
+                self.st_cyl_corners[sc],
+                cylinder_corners(c_xy[n_sc:], c_r[n_sc:], c_z0[n_sc:], c_z1[n_sc:]),
+            ]
+        )
+        rb, kbx = grid_candidates((corners_b - o) @ R, self.el, self.n_c)
+        rc, kcy = grid_candidates((corners_c - o) @ R, self.el, self.n_c)
+        tb = ray_box_pairs(o, dirs_w[rb], b_center[kbx], b_half[kbx], b_yaw[kbx])
+        tc = ray_cylinder_pairs(o, dirs_w[rc], c_xy[kcy], c_r[kcy], c_z0[kcy], c_z1[kcy])
+        n_rays = len(self.dirs_s)
+        t_obj, k_obj = nearest_hits(
+            np.concatenate([rb, rc]),
+            np.concatenate([tb, tc]),
+            np.concatenate([kbx, kcy + len(b_center)]),
+            n_rays,
+        )
+        t_gnd, cls_gnd = w.ground.cast(o, dirs_w)
+
+        # --- nearest of objects / ground / ego body ---
+        t = np.minimum(np.minimum(t_obj, t_gnd), self.t_ego)
+        hit = np.isfinite(t)
+        from_ego = hit & (self.t_ego == t)
+        from_obj = hit & ~from_ego & (t_obj == t)
+        from_gnd = hit & ~from_ego & ~from_obj
+
+        n_b = len(b_center)
+        # map global primitive index (boxes then cylinders) to label rows (boxes: static, agent;
+        # cylinders: static, agent) -- the label arrays are laid out in the same order
+        cls = np.full(n_rays, Cls.UNLABELED, dtype=np.int16)
+        inst = np.zeros(n_rays, dtype=np.int32)
+        mos = np.zeros(n_rays, dtype=np.int8)
+        refl = np.zeros(n_rays)
+        k = k_obj[from_obj]
+        assert n_b == n_sb + int(ab.sum())
+        cls[from_obj] = lab_cls[k]
+        inst[from_obj] = lab_inst[k]
+        mos[from_obj] = lab_mos[k]
+        refl[from_obj] = lab_refl[k]
+        cls[from_gnd] = cls_gnd[from_gnd]
+        hp = o + dirs_w[from_gnd] * t[from_gnd, None]
+        g_refl = np.array([np.mean(REFLECTIVITY.get(c, (0.2, 0.2))) for c in range(len(Cls))])
+        refl[from_gnd] = g_refl[cls_gnd[from_gnd]]
+        mark = (cls_gnd[from_gnd] == Cls.ROAD) & w.ground.marking(hp[:, 0], hp[:, 1])
+        refl[np.flatnonzero(from_gnd)[mark]] = MARKING_REFLECTIVITY
+        cls[from_ego] = Cls.EGO
+        mos[from_ego] = ego_mos_state(ego_v)
+        refl[from_ego] = self.ego_refl
+
+        # --- sensor effects ---
+        rng = np.random.default_rng([w.seed, 1, index])
+        r = t + rng.normal(0.0, s.range_noise, n_rays)
+        keep = hit & (r >= s.min_range) & (r <= s.max_range)
+        keep &= rng.random(n_rays) >= s.dropout
+        with np.errstate(invalid="ignore"):
+            falloff = 1.0 - np.minimum(r / s.max_range, 1.0) ** 2
+        keep &= refl * falloff >= WEAK_RETURN
+        idx = np.flatnonzero(keep)
+        texture = np.exp(rng.normal(0.0, 0.15, n_rays))
+        inten = np.clip(refl * texture * (0.6 + 0.4 * falloff), 0.0, 1.0) * s.intensity_scale
+        points = (self.dirs_s[idx] * r[idx, None]).astype(np.float32)
+
+        boxes = self._boxes(state, o, pose, reach)
+        return Scan(
+            points=points,
+            intensity=inten[idx].astype(np.float32),
+            timestamp=float(time),
+            pose=pose,
+            semantic=cls[idx],
+            instance=inst[idx],
+            mos=mos[idx],
+            ego_mask=from_ego[idx],
+            boxes=boxes,
+            name=name,
+            extras={"ring": (idx % self.n_b).astype(np.int16)},
+        )
+
+    def _boxes(self, state, o: np.ndarray, pose: np.ndarray, reach: float) -> Boxes:
+        ag = self.w.agents
+        if len(ag) == 0:
+            return Boxes.empty()
+        near = np.hypot(state.x - o[0], state.y - o[1]) < reach
+        world = Boxes(
+            center=np.column_stack([state.x, state.y, state.z + ag.size[:, 2] / 2])[near],
+            size=ag.size[near].copy(),
+            yaw=state.yaw[near].copy(),
+            velocity=state.velocity[near],
+            cls=ag.cls[near].copy(),
+            instance=ag.instance[near].copy(),
+            moving=state.mos[near].copy(),
+        )
+        return world.transformed(np.linalg.inv(pose))
+
+
+def simulate_sequence(
+    sensor: SensorConfig | str,
+    n_scans: int,
+    seed: int,
+    world: WorldConfig | None = None,
+    name: str = "",
+    keyframes_only: bool = False,
+    progress: Callable[[int], None] | None = None,
+) -> InMemorySequence:
+    """Simulate ``n_scans`` consecutive sweeps (at the sensor rate) of a fresh street.
+
+    sensor: a :class:`SensorConfig` or a preset name (see :func:`topmos.data.sensors.get_sensor`).
+    seed: the street, the agents, the ego drive and the noise are a pure function of ``seed``
+    (bit-identical scans for the same seed and arguments).
+    keyframes_only: ray-cast only sweeps ``0, k, 2k, ...`` (``k = sensor.keyframe_every``); the
+    returned sequence then holds only those (``seq.keyframe_every == 1``) and they equal the
+    corresponding sweeps of a full simulation.
+    progress: called with the number of scans done after each scan.
+
+    The returned :class:`InMemorySequence` carries ``keyframe_every``, ``sensor``,
+    ``sensor_to_vehicle`` (4, 4) (vehicle = ego frame: x fwd, y left, z up, on the ground),
+    ``sweep_indices`` (index of each scan among the sweeps) and ``beam_divergence``.
+    """
+    sensor = resolve_sensor(sensor)
+    cfg = world if world is not None else WorldConfig()
+    if not isinstance(n_scans, int | np.integer) or n_scans < 1:
+        raise ValueError(f"n_scans must be a positive integer, got {n_scans!r}")
+    if not isinstance(seed, int | np.integer) or seed < 0:
+        raise ValueError(f"seed must be a non-negative integer, got {seed!r}")
+    w = build_world(sensor, int(n_scans), int(seed), cfg)
+    caster = _Caster(w)
+    kf = sensor.keyframe_every
+    indices = list(range(0, n_scans, kf)) if keyframes_only else list(range(n_scans))
+    label = name or f"sim-{sensor.name}-{seed}"
+    scans = []
+    for j, i in enumerate(indices):
+        scans.append(caster.scan(i, i * sensor.scan_period, f"{label}/{i:06d}"))
+        if progress is not None:
+            progress(j + 1)
+    seq = InMemorySequence(scans, name=label, beam_divergence=sensor.beam_divergence)
+    seq.keyframe_every = 1 if keyframes_only else kf
+    seq.sensor = sensor
+    seq.sensor_to_vehicle = caster.T_vs.copy()
+    seq.sweep_indices = np.array(indices, dtype=np.int64)
+    return seq
+
+
+def simulate_keyframes(
+    sensor: SensorConfig | str,
+    n_keyframes: int,
+    seed: int,
+    world: WorldConfig | None = None,
+    name: str = "",
+    progress: Callable[[int], None] | None = None,
+) -> InMemorySequence:
+    """Only the ``n_keyframes`` keyframes of a sequence of ``n_keyframes * keyframe_every``
+    sweeps (same scans as the keyframes of :func:`simulate_sequence`)."""
+    sensor = resolve_sensor(sensor)
+    return simulate_sequence(
+        sensor, n_keyframes * sensor.keyframe_every, seed, world, name, True, progress
+    )
