@@ -38,7 +38,10 @@ def _ply(path, binary: bool):
         arr["x"], arr["y"], arr["z"], arr["tag"], arr["i"] = *PTS.T, 7, INT
         path.write_bytes(head.encode() + arr.tobytes())
     else:
-        rows = [f"{p[0]!r} {p[1]!r} {p[2]!r} 7 {i!r}" for p, i in zip(PTS.tolist(), INT.tolist())]
+        rows = [
+            f"{p[0]!r} {p[1]!r} {p[2]!r} 7 {i!r}"
+            for p, i in zip(PTS.tolist(), INT.tolist(), strict=True)
+        ]
         path.write_text(head + "\n".join(rows) + "\n")
 
 
