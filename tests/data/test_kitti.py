@@ -103,3 +103,26 @@ def test_sequence_without_labels_has_no_mos(tmp_path):
     (folder / "labels").rmdir()
     scan = KittiDataset(tmp_path).sequence("11")[0]
     assert scan.mos is None and scan.instance is None and len(scan) == len(seq[0])
+
+
+def test_simulator_round_trip(tmp_path):
+    from topmos.data.simulator import simulate_sequence
+
+    sim = simulate_sequence("kitti-small", 3, seed=5)
+    write_kitti_sequence(sim, tmp_path, 2)
+    seq = KittiDataset(tmp_path).sequence("02")
+    np.testing.assert_allclose(seq.poses(), sim.poses(), atol=1e-6)
+    np.testing.assert_allclose(seq.timestamps(), sim.timestamps() - sim[0].timestamp, atol=1e-9)
+    for i in range(len(sim)):
+        a, b = seq[i], sim[i]
+        assert np.array_equal(a.points, b.points) and np.array_equal(a.intensity, b.intensity)
+        assert np.array_equal(a.instance, b.instance)
+        labelled = b.semantic != Cls.EGO  # KITTI has no ego class: ego points come back unlabeled
+        assert np.array_equal(a.mos[labelled], b.mos[labelled])
+        assert (a.mos[~labelled] == MOS_UNKNOWN).all()
+        assert (b.mos == MOS_MOVING).any()
+    # the nuScenes preset contributes only its keyframes to the KITTI layout
+    nus = simulate_sequence("nuscenes-small", 21, seed=1)
+    write_kitti_sequence(nus, tmp_path, 3)
+    kseq = KittiDataset(tmp_path).sequence("03")
+    assert len(kseq) == 3 and np.array_equal(kseq[1].points, nus[10].points)

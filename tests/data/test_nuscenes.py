@@ -168,3 +168,87 @@ def test_quaternion_round_trip():
         np.testing.assert_allclose(
             Quaternion(rotation_to_quaternion(R)).rotation_matrix, R, atol=1e-12
         )
+
+
+# --- simulator -> nuScenes layout -> unmodified devkit -> reader --------------------------------
+def _state(speed, group):
+    from topmos.data.classes import SPEED_THRESHOLDS
+
+    lo, hi = SPEED_THRESHOLDS[group]
+    return 0 if speed < lo else 1 if speed > hi else -1
+
+
+def _clear_instances(sim, k, every):
+    """Sim instances at keyframe k whose labels a finite difference must reproduce.
+
+    The devkit's box_velocity is the central difference of the neighbouring keyframes' centres
+    (+-0.5 s), not the instantaneous speed the simulator thresholds. They agree when the object's
+    true speed keeps the same MOS state at k-1, k, k+1 and stays clear of the thresholds (0.25 m/s;
+    0.03 m/s inside an ambiguous band), so only those objects are compared exactly.
+    """
+    from topmos.data.classes import CLASS_GROUP
+
+    def speeds(i):
+        b = sim[i].boxes
+        return {
+            int(n): (float(s), int(c)) for n, s, c in zip(b.instance, b.speed, b.cls, strict=True)
+        }
+
+    here = speeds(k * every)
+    nbrs = [speeds(j * every) for j in (k - 1, k + 1) if 0 <= j * every < len(sim)]
+    out = set()
+    for inst, (sp, cls) in here.items():
+        group = CLASS_GROUP.get(cls)
+        if group is None or not nbrs or any(inst not in n for n in nbrs):
+            continue
+        from topmos.data.classes import SPEED_THRESHOLDS
+
+        lo, hi = SPEED_THRESHOLDS[group]
+        all_sp = [sp] + [n[inst][0] for n in nbrs]
+        states = {_state(s, group) for s in all_sp}
+        margin = 0.03 if states == {-1} else 0.25
+        if len(states) == 1 and min(min(abs(s - lo), abs(s - hi)) for s in all_sp) >= margin:
+            out.add(inst)
+    return out
+
+
+def test_simulator_round_trip_through_the_devkit(tmp_path):
+    from topmos.data.simulator import simulate_sequence
+
+    sims = [simulate_sequence("nuscenes-small", 41, seed=s) for s in (3, 4)]
+    write_nuscenes(sims, tmp_path, version="v1.0-mini")
+    ds = NuScenesDataset(tmp_path, version="v1.0-mini")
+    compared = hesitating = ego_moving = 0
+    total = agree = 0
+    for sim, name in zip(sims, ["scene-0061", "scene-0103"], strict=True):
+        seq = ds.sequence(name)
+        assert len(seq) == 5
+        for k in range(len(seq)):
+            a, b = seq[k], sim[10 * k]
+            assert np.array_equal(a.points, b.points)
+            np.testing.assert_allclose(a.pose, b.pose, atol=1e-6)
+            # stuff and ego points: exactly the simulator's labels (the ego drives steadily)
+            stuff = b.instance == 0
+            assert np.array_equal(a.mos[stuff], b.mos[stuff])
+            assert np.array_equal(a.ego_mask, b.ego_mask)
+            ego_moving += int((a.mos[a.ego_mask] == MOS_MOVING).sum())
+            # objects clear of the threshold bands: exactly the simulator's labels
+            clear = np.isin(b.instance, list(_clear_instances(sim, k, 10)))
+            assert np.array_equal(a.mos[clear], b.mos[clear])
+            compared += int(clear.sum())
+            hesitating += int((clear & (b.mos == MOS_UNKNOWN)).sum())
+            # instances: the same partition of the object points (ids are renumbered)
+            obj = b.instance > 0
+            pairs = set(
+                zip(
+                    a.instance[obj & (a.instance > 0)],
+                    b.instance[obj & (a.instance > 0)],
+                    strict=True,
+                )
+            )
+            assert len({p[0] for p in pairs}) == len(pairs) == len({p[1] for p in pairs})
+            total += len(a)
+            agree += int((a.mos == b.mos).sum())
+    assert compared > 500 and ego_moving > 100
+    assert agree / total > 0.99
+    assert hesitating > 0, "no hesitating agent compared: pick other seeds"

@@ -12,7 +12,9 @@ barriers, debris, animals) use the human thresholds.
 * any other attribute or none: speed alone (static below, moving above, unknown between).
 
 Per point, with lidarseg labels: a point inside a box (devkit ``points_in_box``) takes the box's
-state only if its lidarseg class is the box's category; object-class points outside a matching
+state only if its lidarseg class is the box's category (the box is enlarged by
+:data:`BOX_MARGIN` on each side for this test, as range noise scatters an object's returns a few
+cm outside its tight box); object-class points outside a matching
 box and ``noise`` points are unknown; static lidarseg classes (flat.*, static.*,
 static_object.bicycle_rack) are static; ``vehicle.ego`` (31) points are moving when the ego speed
 (central difference of the neighbouring LiDAR sample_data ego poses) is > 1.0 m/s, static when
@@ -62,6 +64,10 @@ STATIC_ATTRIBUTES = frozenset(
 STATIC_LIDARSEG = np.array(
     [i for i, n in enumerate(NUSC_LIDARSEG_NAMES) if n.startswith(("flat.", "static"))], np.int64
 )
+#: metres added on every side of a box before ``points_in_box`` when lidarseg labels exist: range
+#: noise (~2 cm, 1 sigma) puts an object's own returns a few cm outside its tight box; the lidarseg
+#: class check keeps the enlarged box from taking road or other objects' points
+BOX_MARGIN = 0.1
 #: ego footprint in the ego frame (x fwd from the rear axle, y left, z up from the ground), m:
 #: (xmin, xmax, ymin, ymax, zmin, zmax); used only when there are no lidarseg labels
 EGO_BOX = (-1.0, 3.4, -1.0, 1.0, -0.5, 2.3)
@@ -128,12 +134,14 @@ def keyframe_labels(
     lidarseg: np.ndarray | None,
     instance_ids: dict[str, int],
     boxes: list[Any] | None = None,
+    box_margin: float = BOX_MARGIN,
 ) -> KeyframeLabels:
     """Apply the refinement rule to one keyframe.
 
     points: (N, 3) LIDAR_TOP frame; lidarseg: (N,) uint8 32-class indices or None;
     instance_ids: instance token -> scene instance id; boxes: devkit boxes in the sensor frame
-    (``nusc.get_sample_data(sd_token)[1]``), fetched when None.
+    (``nusc.get_sample_data(sd_token)[1]``), fetched when None; box_margin: metres added on every
+    side of a box when lidarseg labels are available (see :data:`BOX_MARGIN`).
     """
     from nuscenes.utils.geometry_utils import points_in_box
 
@@ -175,7 +183,11 @@ def keyframe_labels(
         tokens.append(box.token)
         states.append(state)
         speeds.append(speed)
-        inside = points_in_box(box, pts_t) & ~assigned & ~ego_mask
+        test_box = box
+        if lidarseg is not None and box_margin > 0:
+            test_box = box.copy()
+            test_box.wlh = np.asarray(box.wlh, np.float64) + 2.0 * box_margin
+        inside = points_in_box(test_box, pts_t) & ~assigned & ~ego_mask
         if lidarseg is not None:
             inside &= lidarseg == cat_index.get(box.name, -1)
         mos[inside] = state

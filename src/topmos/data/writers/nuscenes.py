@@ -17,7 +17,8 @@ One scene (and one log) per sequence. Every ``keyframe_every``-th scan (the simu
 next keyframe's sample (the last keyframe's for trailing sweeps), as in the real data.
 
 Frames: the scan's sensor frame is the LIDAR_TOP frame; ``calibrated_sensor`` (ego <- lidar) is
-``sequence.sensor.sensor_to_vehicle()`` when the sequence carries its sensor config, else the
+``sequence.sensor_to_vehicle`` (simulator) or ``sequence.sensor.sensor_to_vehicle()`` when the
+sequence carries them, else the
 standard nuScenes mount (t = [0.94, 0, 1.84], LiDAR x = ego right, y = ego forward);
 ``ego_pose`` = scan pose @ inv(calibrated_sensor), so ego_pose x calibrated_sensor gives the
 scan pose back. Annotations (keyframes only) are global boxes, size [w, l, h], with instance
@@ -260,11 +261,12 @@ def _write_scene(
 ) -> None:
     every = int(getattr(seq, "keyframe_every", 1) or 1)
     sensor = getattr(seq, "sensor", None)
-    C = (
-        np.asarray(sensor.sensor_to_vehicle(), np.float64)
-        if sensor is not None and hasattr(sensor, "sensor_to_vehicle")
-        else DEFAULT_LIDAR_TO_EGO
-    )
+    if getattr(seq, "sensor_to_vehicle", None) is not None:
+        C = np.asarray(seq.sensor_to_vehicle, np.float64)
+    elif sensor is not None and hasattr(sensor, "sensor_to_vehicle"):
+        C = np.asarray(sensor.sensor_to_vehicle(), np.float64)
+    else:
+        C = DEFAULT_LIDAR_TO_EGO
     C_inv = np.linalg.inv(C)
     log_name = f"topmos-sim-{si:04d}-2018-08-01-15-16-36+0800"
     log_token = _token("log", version, si)
