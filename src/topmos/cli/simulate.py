@@ -125,15 +125,16 @@ def simulate(
     if out_dir.exists() and not out_dir.is_dir():
         raise typer.BadParameter(f"{out_dir} exists and is not a folder", param_hint="OUT_DIR")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
-        console.print(
-            f"[red]error:[/red] {out_dir} is not empty; pass --force to write into it "
-            "(existing files of the same sequences are overwritten)"
+        typer.echo(
+            f"error: {out_dir} is not empty; pass --force to write into it "
+            "(existing files of the same sequences are overwritten)",
+            err=True,
         )
         raise typer.Exit(code=2)
     try:
         world_cfg = WorldConfig.load(world, overrides)
     except ConfigError as exc:
-        console.print(f"[red]error:[/red] {exc}")
+        typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from exc
     sensor = get_sensor(preset)
     kf = sensor.keyframe_every

@@ -307,7 +307,8 @@ def simulate_sequence(
 
     The returned :class:`InMemorySequence` carries ``keyframe_every``, ``sensor``,
     ``sensor_to_vehicle`` (4, 4) (vehicle = ego frame: x fwd, y left, z up, on the ground),
-    ``sweep_indices`` (index of each scan among the sweeps) and ``beam_divergence``.
+    ``sweep_indices`` (index of each scan among the sweeps), ``ego_speed`` (S,) m/s and
+    ``beam_divergence``.
     """
     sensor = resolve_sensor(sensor)
     cfg = world if world is not None else WorldConfig()
@@ -330,6 +331,7 @@ def simulate_sequence(
     seq.sensor = sensor
     seq.sensor_to_vehicle = caster.T_vs.copy()
     seq.sweep_indices = np.array(indices, dtype=np.int64)
+    seq.ego_speed = np.array([w.ego_state(i * sensor.scan_period)[1] for i in indices])
     return seq
 
 

@@ -1,0 +1,236 @@
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from topmos.cli import app
+from topmos.data.classes import (
+    CLASS_GROUP,
+    EGO_THRESHOLDS,
+    MOS_MOVING,
+    MOS_STATIC,
+    MOS_UNKNOWN,
+    Cls,
+    mos_state_from_speed,
+)
+from topmos.data.sensors import get_sensor
+from topmos.data.simulator import WorldConfig, simulate_keyframes, simulate_sequence
+from topmos.viz.bev import plot_scan_bev
+
+
+@pytest.fixture(scope="module")
+def seq():
+    return simulate_sequence("nuscenes-small", 30, seed=5)
+
+
+def _scans_equal(a, b):
+    assert np.array_equal(a.points, b.points)
+    for f in ("intensity", "semantic", "instance", "mos", "ego_mask"):
+        assert np.array_equal(getattr(a, f), getattr(b, f)), f
+    assert a.timestamp == b.timestamp and np.array_equal(a.pose, b.pose)
+    for f in a.boxes.__dataclass_fields__:
+        assert np.array_equal(getattr(a.boxes, f), getattr(b.boxes, f)), f
+    assert np.array_equal(a.extras["ring"], b.extras["ring"])
+
+
+def test_scans_have_the_sensor_layout(seq):
+    sensor = get_sensor("nuscenes-small")
+    assert len(seq) == 30 and seq.keyframe_every == 10 and seq.sensor == sensor
+    assert seq.beam_divergence == pytest.approx(0.003)
+    np.testing.assert_allclose(np.diff([s.timestamp for s in seq]), 0.05)
+    for s in seq:
+        n = len(s)
+        assert 3000 < n <= sensor.azimuth_steps * sensor.n_beams
+        assert s.points.dtype == np.float32 and s.intensity.dtype == np.float32
+        assert s.semantic.dtype == np.int16 and s.instance.dtype == np.int32
+        assert s.mos.dtype == np.int8 and s.ego_mask.dtype == bool
+        r = np.linalg.norm(s.points, axis=1)
+        assert r.min() >= sensor.min_range and r.max() <= sensor.max_range
+        assert 0 <= s.intensity.min() and s.intensity.max() <= 255 and s.intensity.max() > 50
+        assert set(np.unique(s.extras["ring"])) <= set(range(32))
+        # stuff carries no instance and is static
+        stuff = (s.instance == 0) & ~s.ego_mask
+        assert (s.mos[stuff] == MOS_STATIC).all()
+        assert {Cls.ROAD, Cls.SIDEWALK, Cls.BUILDING, Cls.CAR, Cls.PEDESTRIAN} <= set(
+            s.semantic.tolist()
+        )
+
+
+def test_moving_object_points_lie_in_their_box_and_carry_its_instance(seq):
+    checked = 0
+    for s in seq:
+        b = s.boxes
+        for k in np.flatnonzero(b.moving == MOS_MOVING):
+            mine = s.instance == b.instance[k]
+            if mine.sum() < 3:
+                continue
+            inside = b.select(np.arange(len(b)) == k).points_inside(s.points[mine], margin=0.1)
+            assert (inside == 0).all()
+            assert (s.semantic[mine] == b.cls[k]).all()
+            assert (s.mos[mine] == MOS_MOVING).all()
+            checked += 1
+    assert checked >= 20
+
+
+def test_no_ray_passes_through_an_object(seq):
+    """Occlusion: every point inside a (slightly shrunk) box belongs to that box's object."""
+    total = 0
+    for s in seq.scans[::3]:
+        b = s.boxes
+        shrunk = b.select(np.ones(len(b), bool))
+        shrunk.size = np.maximum(b.size - 0.3, 0.05)  # clear of ground and range noise
+        k = shrunk.points_inside(s.points)
+        inside = k >= 0
+        total += inside.sum()
+        assert (s.instance[inside] == b.instance[k[inside]]).all()
+    assert total > 100  # points on inner surfaces (cabins, riders) are inside the boxes
+
+
+def test_moving_flags_follow_the_speed_thresholds(seq):
+    states = set()
+    for s in seq:
+        b = s.boxes
+        assert len(b) > 20
+        speed = b.speed
+        for k in range(len(b)):
+            group = CLASS_GROUP[int(b.cls[k])]
+            expect = mos_state_from_speed(speed[k], group)
+            assert b.moving[k] == expect
+            lo, hi = {"human": (0.375, 0.6), "cycle": (0.375, 1.0), "vehicle": (0.5, 1.0)}[group]
+            assert (b.moving[k] == MOS_UNKNOWN) == (lo <= speed[k] <= hi)
+            states.add(int(b.moving[k]))
+            pts = s.instance == b.instance[k]
+            assert (s.mos[pts] == b.moving[k]).all()
+    # parked/standing, moving and hesitating (ambiguous band) objects all occur
+    assert states == {MOS_STATIC, MOS_MOVING, MOS_UNKNOWN}
+    assert any((s.mos == MOS_UNKNOWN).any() for s in seq)
+
+
+def test_box_velocity_is_in_the_sensor_frame(seq):
+    a, b = seq[10], seq[11]
+    dt = b.timestamp - a.timestamp
+    wa = a.boxes.transformed(a.pose)
+    wb = b.boxes.transformed(b.pose)
+    common = np.intersect1d(wa.instance, wb.instance)
+    moved = 0
+    for inst in common:
+        i, j = np.flatnonzero(wa.instance == inst)[0], np.flatnonzero(wb.instance == inst)[0]
+        step = wb.center[j, :2] - wa.center[i, :2]
+        v_mid = (wa.velocity[i, :2] + wb.velocity[j, :2]) / 2
+        np.testing.assert_allclose(step, v_mid * dt, atol=0.01)
+        moved += np.linalg.norm(step) > 0.1
+    assert moved >= 3
+
+
+def test_road_points_lie_on_the_ground_plane(seq):
+    s = seq[0]
+    p = s.points_world()[s.semantic == Cls.ROAD]
+    A = np.column_stack([p[:, 0], np.ones(len(p))])
+    coef, *_ = np.linalg.lstsq(A, p[:, 2], rcond=None)
+    assert abs(coef[0]) <= WorldConfig().max_slope + 1e-9
+    assert np.std(p[:, 2] - A @ coef) < 0.03  # range noise 2 cm, nothing else
+
+
+def test_same_seed_is_bit_identical_and_different_seed_differs():
+    a = simulate_sequence("nuscenes-small", 3, seed=11)
+    b = simulate_sequence("nuscenes-small", 3, seed=11)
+    c = simulate_sequence("nuscenes-small", 3, seed=12)
+    for x, y in zip(a, b, strict=True):
+        _scans_equal(x, y)
+    assert not np.array_equal(a[0].points[:100], c[0].points[:100]) or len(a[0]) != len(c[0])
+    assert not np.array_equal(a[0].pose, c[0].pose) or len(a[0].boxes) != len(c[0].boxes)
+
+
+def test_keyframes_only_equals_the_keyframes_of_a_full_run():
+    full = simulate_sequence("nuscenes-small", 30, seed=3)
+    kf = simulate_keyframes("nuscenes-small", 3, seed=3)
+    assert len(kf) == 3 and kf.keyframe_every == 1 and list(kf.sweep_indices) == [0, 10, 20]
+    for j, i in enumerate((0, 10, 20)):
+        _scans_equal(kf[j], full[i])
+
+
+def test_ego_points_near_sensor_moving_iff_ego_moves():
+    world = WorldConfig(
+        ego_speed=(6.0, 6.0), ego_stop_probability=1.0, ego_stop_duration=(3.0, 3.0)
+    )
+    seq = simulate_keyframes("nuscenes-small", 20, seed=2, world=world)
+    speed = seq.ego_speed
+    # the recorded ego speed is the pose's speed (central differences over 0.5 s)
+    pos = np.array([s.origin for s in seq])
+    fd = np.linalg.norm(pos[2:, :2] - pos[:-2, :2], axis=1) / 1.0
+    np.testing.assert_allclose(fd, (speed[2:] + speed[:-2] + 2 * speed[1:-1]) / 4, atol=0.5)
+    assert (speed > 1.0).any() and (speed < EGO_THRESHOLDS[0]).any()
+    for s, v in zip(seq, speed, strict=True):
+        ego = s.ego_mask
+        assert 20 <= ego.sum() < 0.1 * len(s)
+        assert np.linalg.norm(s.points[ego], axis=1).max() < 3.0
+        assert (s.semantic[ego] == Cls.EGO).all() and (s.instance[ego] == 0).all()
+        assert ((s.mos[ego] == MOS_MOVING).all()) == (v > 1.0)
+        if v < EGO_THRESHOLDS[0]:
+            assert (s.mos[ego] == MOS_STATIC).all()
+        assert (s.semantic[~ego] != Cls.EGO).all()
+
+
+def test_kitti_small_remission_and_no_keyframe_subsampling():
+    seq = simulate_sequence("kitti-small", 2, seed=1)
+    assert seq.keyframe_every == 1 and seq.beam_divergence == pytest.approx(0.002)
+    s = seq[1]
+    assert s.timestamp == pytest.approx(0.1)
+    assert 0.0 <= s.intensity.min() and s.intensity.max() <= 1.0
+    assert np.linalg.norm(s.points, axis=1).min() >= 2.5
+
+
+def test_bad_arguments_are_rejected():
+    with pytest.raises(ValueError, match="n_scans"):
+        simulate_sequence("nuscenes-small", 0, seed=0)
+    with pytest.raises(ValueError, match="seed"):
+        simulate_sequence("nuscenes-small", 2, seed=-1)
+    with pytest.raises(ValueError, match="unknown sensor preset"):
+        simulate_sequence("hdl", 2, seed=0)
+    with pytest.raises(ValueError, match="ego_speed"):
+        WorldConfig(ego_speed=(5.0, 1.0))
+
+
+def test_preview_png_is_written(seq, tmp_path):
+    s = seq[0]
+    for color_by in ("class", "mos"):
+        out = plot_scan_bev(s, tmp_path / f"{color_by}.png", title="t", color_by=color_by)
+        data = out.read_bytes()
+        assert data[:8] == b"\x89PNG\r\n\x1a\n" and len(data) > 10_000
+    labels = (s.mos == MOS_MOVING).astype(int)
+    plot_scan_bev(s, tmp_path / "o.png", labels=labels, label_colors={0: (0, 0, 1), 1: (1, 0, 0)})
+    assert (tmp_path / "o.png").is_file()
+    with pytest.raises(ValueError, match="colors"):
+        plot_scan_bev(s, tmp_path / "bad.png", colors=np.zeros((3, 3)))
+    with pytest.raises(ValueError, match="color_by"):
+        plot_scan_bev(s, tmp_path / "bad.png", color_by="speed")
+
+
+def test_cli_simulate_writes_kitti_and_preview_and_refuses_non_empty(tmp_path):
+    runner = CliRunner()
+    out, png = tmp_path / "sim", tmp_path / "sim.png"
+    args = [
+        "simulate",
+        "--preset",
+        "nuscenes-small",
+        "--sequences",
+        "2",
+        "--scans",
+        "2",
+        "--seed",
+        "4",
+    ]
+    args += ["--format", "kitti", str(out), "--preview", str(png), "--keyframes-only"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 0, res.output
+    assert "moving points" in res.output and "ego points" in res.output
+    assert png.read_bytes()[:4] == b"\x89PNG"
+    for sid in ("00", "01"):
+        bins = sorted((out / "sequences" / sid / "velodyne").glob("*.bin"))
+        assert len(bins) == 2
+        pts = np.fromfile(bins[0], dtype=np.float32).reshape(-1, 4)
+        assert len(pts) > 3000
+    again = runner.invoke(app, args)
+    assert again.exit_code != 0 and "not empty" in again.output and "--force" in again.output
+    assert runner.invoke(app, [*args, "--force"]).exit_code == 0
+    bad = runner.invoke(app, ["simulate", "--preset", "lidar", str(tmp_path / "x")])
+    assert bad.exit_code != 0 and "nuscenes-small" in bad.output
