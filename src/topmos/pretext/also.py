@@ -1,0 +1,162 @@
+"""ALSO (Boulch et al., CVPR 2023): single-scan surface reconstruction as occupancy.
+
+Targets (per sample, numpy, after the sample's augmentation): ``n_queries`` query points drawn
+along the current scan's beams (:func:`topmos.geometry.rays.also_queries`: a third just behind a
+return, occupied; a third just in front, free; a third anywhere on the line of sight, free), and
+for each query its ``max_neighbors`` nearest current points within ``radius``
+(:func:`topmos.geometry.neighbors.radius_neighbors`).
+
+Decoder (the authors' "InterpNet"): every (query, neighbour) pair is one prediction from
+``[F_j, q - p_j]`` (the neighbour's encoder feature and the metric offset) through
+Linear-ReLU-Linear-ReLU-Linear-Linear, 128 wide; loss = mean binary cross-entropy over pairs (each
+pair carries its query's label), plus optionally an L1 intensity term on the near-surface pairs.
+
+Deviations from the authors' ports (baselines.md section 1.6), all deliberate:
+
+* queries, neighbour positions and offsets are in the *augmented* frame (the same transform as the
+  encoder input; TOP's port used the un-augmented scan, misaligning offsets and features);
+* the neighbours are the nearest ones within the radius, not the first 32 in scan order;
+* neighbour positions are the augmented current points without the input jitter (<= 5 cm);
+* no voxel decimation and no 16k input subsampling: the encoder input is common to all methods.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from pydantic import Field
+from torch import nn
+
+from topmos.geometry.augment import Augmentation
+from topmos.geometry.neighbors import neighbor_pairs, radius_neighbors
+from topmos.geometry.rays import ALSO_FAR, also_queries
+from topmos.models.heads import MLP
+from topmos.pretext.base import (
+    PretextConfig,
+    PretextTask,
+    Schedule,
+    concat_with_offsets,
+    current_offsets,
+    register_pretext,
+)
+
+
+class AlsoConfig(PretextConfig):
+    """ALSO settings; defaults are the authors' nuScenes values (KITTI-type data: 4096 queries)."""
+
+    n_queries: int = Field(2048, ge=3)
+    delta: float = Field(0.1, gt=0)  # m, how far behind / in front of a return
+    radius: float = Field(1.0, gt=0)  # m, neighbourhood ball
+    max_neighbors: int = Field(32, ge=1)
+    hidden: int = Field(128, ge=1)
+    # intensity regression (original ALSO); TOP's port and the default here leave it off
+    intensity_weight: float = Field(0.0, ge=0)
+    intensity_divisor: float = Field(255.0, gt=0)  # nuScenes 0..255; use 1 for KITTI remission
+
+
+@register_pretext
+class AlsoTask(PretextTask):
+    """ALSO's occupancy-of-queries objective on current-point features."""
+
+    name = "also"
+    config_class = AlsoConfig
+    schedule = Schedule(epochs=200, batch_size=4, lr_start=1e-4, lr_max=1e-3)
+    config: AlsoConfig
+
+    def __init__(self, feature_dim: int, config: AlsoConfig | None = None):
+        super().__init__(feature_dim, config)
+        h = self.config.hidden
+        n_out = 2 if self.config.intensity_weight > 0 else 1
+        # Linear-ReLU-Linear-ReLU-Linear, then the output layer with no activation before it
+        self.decoder = nn.Sequential(MLP([feature_dim + 3, h, h, h]), nn.Linear(h, n_out))
+
+    def make_targets(
+        self,
+        sample: Any,
+        aug: Augmentation,
+        rng: np.random.Generator,
+        cache_entry: Any | None = None,
+    ) -> dict[str, np.ndarray]:
+        """Queries and (query, neighbour) pairs of one sample, in the augmented current frame.
+
+        Returns ``query`` (Q, 3) f32, ``label`` (Q,) f32, ``kind`` (Q,) i8 (0 behind, 1 front,
+        2 far), ``pair_query`` (P,) i64 row in ``query``, ``pair_point`` (P,) i64 row in
+        ``sample.current.points``, ``pair_offset`` (P, 3) f32 ``q - p``, ``pair_label`` (P,) f32,
+        and with intensity on, ``pair_intensity`` (P,) f32 (-1 = not supervised).
+        """
+        cfg = self.config
+        current = sample.current
+        if len(current) == 0:
+            raise ValueError(f"ALSO: sample {sample.sequence}/{sample.index} has no current points")
+        pts = aug.positions(np.asarray(current.points, np.float64))
+        origin = aug.positions(np.zeros((1, 3)))[0]  # the current sensor (frame origin)
+        q = also_queries(pts, origin, cfg.n_queries, cfg.delta, rng)
+        nbr, _ = radius_neighbors(pts, q.xyz, cfg.radius, cfg.max_neighbors)
+        qrow, prow = neighbor_pairs(nbr)
+        out = {
+            "query": q.xyz,
+            "label": q.label,
+            "kind": q.kind,
+            "pair_query": qrow,
+            "pair_point": prow,
+            "pair_offset": (q.xyz[qrow].astype(np.float64) - pts[prow]).astype(np.float32),
+            "pair_label": q.label[qrow],
+        }
+        if cfg.intensity_weight > 0:
+            inten = np.asarray(current.intensity, np.float32)[q.source] / cfg.intensity_divisor
+            inten = np.where(q.kind == ALSO_FAR, -1.0, inten).astype(np.float32)
+            out["pair_intensity"] = inten[qrow]
+        return out
+
+    def collate(self, targets: list[dict[str, np.ndarray]], n_current: list[int]) -> dict[str, Any]:
+        q_off = current_offsets([len(t["query"]) for t in targets])
+        batch = {
+            "pair_point": concat_with_offsets(targets, "pair_point", current_offsets(n_current)),
+            "pair_query": concat_with_offsets(targets, "pair_query", q_off),
+            "pair_offset": concat_with_offsets(targets, "pair_offset"),
+            "pair_label": concat_with_offsets(targets, "pair_label"),
+            "n_queries": int(sum(len(t["query"]) for t in targets)),
+        }
+        if self.config.intensity_weight > 0:
+            batch["pair_intensity"] = concat_with_offsets(targets, "pair_intensity")
+        return batch
+
+    def forward(self, features: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
+        """(P, 1 or 2) per-pair outputs: occupancy logit (and intensity)."""
+        dev = features.device
+        f = features.index_select(0, batch["pair_point"].to(dev))
+        x = torch.cat([f, batch["pair_offset"].to(dev, f.dtype)], dim=1)
+        return self.decoder(x)
+
+    def loss(
+        self, features: torch.Tensor, batch: dict[str, Any]
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        out = self(features, batch)
+        label = batch["pair_label"].to(out.device, out.dtype)
+        if len(label) == 0:  # no query has a neighbour: nothing to learn from this batch
+            zero = features.sum() * 0.0 + sum(p.sum() * 0.0 for p in self.parameters())
+            return zero, {"pairs": torch.tensor(0.0)}
+        rec = F.binary_cross_entropy_with_logits(out[:, 0], label)
+        loss = rec
+        with torch.no_grad():
+            pred = out[:, 0] > 0
+            occ = label > 0.5
+            inter = (pred & occ).sum()
+            union = (pred | occ).sum()
+            logs = {
+                "bce": rec.detach(),
+                "iou_occupied": inter.float() / union.clamp_min(1).float(),
+                "accuracy": (pred == occ).float().mean(),
+                "pairs": torch.tensor(float(len(label))),
+            }
+        if self.config.intensity_weight > 0:
+            target = batch["pair_intensity"].to(out.device, out.dtype)
+            m = target >= 0
+            if bool(m.any()):
+                l_int = (out[m, 1] - target[m]).abs().mean()
+                loss = loss + self.config.intensity_weight * l_int
+                logs["intensity_l1"] = l_int.detach()
+        return loss, logs

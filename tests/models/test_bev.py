@@ -1,0 +1,50 @@
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from topmos.models.bev import BEVNeck, bilinear_lookup, splat_bev
+
+
+def test_splat_mean_and_count():
+    feats = torch.tensor([[1.0, 2.0], [3.0, 4.0], [10.0, 0.0], [7.0, 7.0]])
+    xy = torch.tensor([[0.1, 0.1], [0.4, 0.2], [1.6, 0.9], [9.0, 0.0]])  # last: outside
+    batch = torch.tensor([0, 0, 1, 0])
+    bev = splat_bev(feats, xy, batch, 2, (0.0, 0.0), 0.5, (2, 4))
+    assert bev.shape == (2, 3, 2, 4)
+    torch.testing.assert_close(bev[0, :2, 0, 0], torch.tensor([2.0, 3.0]))
+    torch.testing.assert_close(bev[0, 2, 0, 0], torch.log(torch.tensor(3.0)))
+    torch.testing.assert_close(bev[1, :2, 1, 3], torch.tensor([10.0, 0.0]))
+    assert bev[0, :2].abs().sum() == 5.0 and bev[1, 2].sum() == torch.log(torch.tensor(2.0))
+
+
+def test_bilinear_matches_grid_sample():
+    rng = np.random.default_rng(0)
+    bev = torch.tensor(rng.normal(size=(2, 3, 5, 7)))
+    lower, cell = (-3.5, -2.5), 1.0
+    xy = torch.tensor(rng.uniform(-4.5, 4.5, size=(40, 2)))
+    batch = torch.tensor(rng.integers(0, 2, size=40))
+    got = bilinear_lookup(bev, xy, batch, lower, cell)
+    g = torch.stack([(xy[:, 0] - lower[0]) / 7.0 * 2 - 1, (xy[:, 1] - lower[1]) / 5.0 * 2 - 1], 1)
+    for b in range(2):
+        m = batch == b
+        ref = F.grid_sample(bev[b : b + 1], g[m][None, None], align_corners=False)
+        torch.testing.assert_close(got[m], ref[0, :, 0].T)
+
+
+def test_neck_shapes_and_gradient():
+    neck = BEVNeck(4, 6, (0.0, 0.0), 1.0, (3, 5), hidden=8, n_layers=3)
+    f = torch.randn(10, 4, requires_grad=True)
+    out = neck(f, torch.rand(10, 2) * 3, torch.zeros(10, dtype=torch.long), 1)
+    assert out.shape == (1, 6, 3, 5)
+    out.sum().backward()
+    assert f.grad is not None and f.grad.abs().sum() > 0
+
+
+@pytest.fixture(autouse=True)
+def _one_torch_thread():
+    """Tiny tensors: one intra-op thread avoids OpenMP spin-waiting on a busy shared CPU."""
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
