@@ -149,6 +149,10 @@ def test_beams_along_the_baseline():
         ]
     )
     cur = np.concatenate([cur, [[7.0, 0.0, 0.0], [3.0, 1e-7, 0.0]]])  # current beams on the axis
+    # antiparallel pairs (parallel centre lines, skipped) and nearly antiparallel ones
+    d = np.array([5.0, 5.0, 1.0]) / np.sqrt(51.0)
+    cur = np.concatenate([cur, [d * 9.0, d * 12.0]])
+    adj = np.concatenate([adj, [a - 4.0 * d, a - 6.0 * d + np.array([0.0, 0.0, 1e-4])]])
     _compare(cur, adj, a, 0.003)
 
 

@@ -69,6 +69,7 @@ MIN_BEAM_RANGE = 1e-6  # m: shorter "beams" carry no direction
 WINDOW_SLACK = 1e-9  # rad added to every pencil-angle window (>> float64 angle rounding)
 BOUND_SLACK = 1e-12  # added to sin(theta/2) when deriving the window (>> dot-product rounding)
 _ARCCOS_BAND = 1e-9  # |c - cos(theta)| below which alpha is computed with arccos itself
+_ANTIPARALLEL_M2 = 1e-6  # 1 - c^2 below this: |m|^2 and s_q from the cross product instead
 
 
 @dataclass
@@ -397,7 +398,19 @@ def _moving_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: in
         k1 = np.flatnonzero(coplanar & sc1)
         p1, q1, c1 = pos[k1], jj[k1], c[k1]
         aj1 = A_j.take(q1)
-        s = (ai_ext.take(p1) - aj1 * c1) / (1.0 - c1 * c1)
+        m2 = 1.0 - c1 * c1
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = (ai_ext.take(p1) - aj1 * c1) / m2
+        anti = np.flatnonzero(m2 < _ANTIPARALLEL_M2)
+        if len(anti):
+            # nearly antiparallel: 1 - c^2 loses precision, use the cross product like scenario 2
+            di_a = b.d_i[cur_ext.take(p1[anti])]
+            dj_a = b.d_j[q1[anti]]
+            m = np.cross(di_a, dj_a)
+            m2a = np.einsum("kc,kc->k", m, m)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                s[anti] = np.einsum("kc,kc->k", np.cross(a, dj_a), m) / m2a
+            s[anti[m2a <= DEGENERATE_M2]] = np.nan  # parallel centre lines: skipped
         u = s * c1 - aj1
         keep, label, w = labeller(s, u, b.r_j.take(q1))
         kk = np.flatnonzero(keep)

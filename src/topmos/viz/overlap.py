@@ -1,0 +1,110 @@
+"""Bird's-eye view of one keyframe's temporal overlapping samples, coloured by occupancy label.
+
+Free samples should lie in empty space between the sensors and the surfaces, occupied ones on the
+surfaces (just behind the adjacent scan's hits) and unknown ones behind them; moving objects show
+up as occupied/free samples where the current and adjacent scans disagree.
+"""
+
+from __future__ import annotations
+
+import os
+import tempfile
+from pathlib import Path
+
+import matplotlib
+
+matplotlib.use("Agg")
+import matplotlib.pyplot as plt  # noqa: E402
+import numpy as np  # noqa: E402
+from matplotlib.lines import Line2D  # noqa: E402
+
+LABEL_COLORS = {0: (0.2, 0.55, 0.95), 1: (0.9, 0.1, 0.1), 2: (1.0, 0.65, 0.0)}
+LABEL_NAMES = {0: "free", 1: "occupied", 2: "unknown"}
+
+
+def plot_overlap_bev(
+    current_points: np.ndarray,
+    positions: np.ndarray,
+    label: np.ndarray,
+    out: Path | str,
+    origins: np.ndarray | None = None,
+    extent: float = 50.0,
+    max_points: int = 300_000,
+    title: str = "",
+    seed: int = 0,
+) -> Path:
+    """Draw and save (atomically) the BEV picture; returns the path written.
+
+    current_points: (N, 3) current scan, current sensor frame (drawn grey).
+    positions: (K, 3) sample positions in the same frame; label: (K,) 0 free/1 occupied/2 unknown.
+    origins: (S, 3) adjacent sensor positions (drawn as black crosses), optional.
+    extent: half width of the square view (m) around the current sensor.
+    max_points: at most this many samples are drawn (seeded uniform subset; occupied first).
+    """
+    current_points = np.asarray(current_points)
+    positions = np.asarray(positions)
+    label = np.asarray(label)
+    if positions.shape != (len(label), 3):
+        raise ValueError(f"positions must be (K, 3) with K = len(label), got {positions.shape}")
+    rng = np.random.default_rng(seed)
+    if len(label) > max_points:
+        occ = np.flatnonzero(label == 1)
+        rest = np.flatnonzero(label != 1)
+        n_rest = max(0, max_points - len(occ))
+        keep = np.concatenate(
+            [occ[:max_points], rng.choice(rest, min(n_rest, len(rest)), replace=False)]
+        )
+        positions, label = positions[keep], label[keep]
+    fig, ax = plt.subplots(figsize=(9, 9), dpi=120)
+    ax.scatter(
+        current_points[:, 0], current_points[:, 1], s=0.3, c="0.25", linewidths=0, zorder=2.5
+    )
+    # draw free first, then unknown, then occupied on top (the rare class must stay visible)
+    for k, size in ((0, 0.4), (2, 0.8), (1, 1.5)):
+        m = label == k
+        if m.any():
+            ax.scatter(
+                positions[m, 0],
+                positions[m, 1],
+                s=size,
+                c=[LABEL_COLORS[k]],
+                linewidths=0,
+                zorder=2 + k,
+            )
+    ax.plot([0], [0], marker="^", c="k", ms=8, zorder=10)
+    if origins is not None and len(origins):
+        o = np.asarray(origins)
+        ax.plot(o[:, 0], o[:, 1], "x", c="k", ms=6, zorder=10)
+    counts = {LABEL_NAMES[k]: int((label == k).sum()) for k in LABEL_NAMES}
+    handles = [
+        Line2D(
+            [],
+            [],
+            ls="",
+            marker="o",
+            c=LABEL_COLORS[k],
+            label=f"{LABEL_NAMES[k]} ({counts[LABEL_NAMES[k]]})",
+        )
+        for k in LABEL_COLORS
+    ]
+    handles.append(Line2D([], [], ls="", marker="o", c="0.25", label="current scan"))
+    handles.append(Line2D([], [], ls="", marker="x", c="k", label="adjacent sensors"))
+    ax.legend(handles=handles, loc="upper right", markerscale=2, fontsize=8)
+    ax.set_xlim(-extent, extent)
+    ax.set_ylim(-extent, extent)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x (m, current sensor frame)")
+    ax.set_ylabel("y (m)")
+    ax.set_title(title or "temporal overlapping samples")
+    out = Path(out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(suffix=out.suffix or ".png", dir=out.parent)
+    os.close(fd)
+    try:
+        fig.savefig(tmp, bbox_inches="tight")
+        os.replace(tmp, out)
+    finally:
+        plt.close(fig)
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+    return out
