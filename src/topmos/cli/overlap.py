@@ -258,6 +258,8 @@ def show_overlap(
         if not 0 <= scan < len(builder):
             _fail(f"sequence {seq.name!r}: --scan {scan} out of range (0..{len(builder) - 1})")
         sample = builder[scan]
+        if slot is not None and not 0 <= slot < len(sample.adjacent):
+            _fail(f"--slot {slot}: the keyframe has {len(sample.adjacent)} adjacent scans")
         if entry is None:
             theta = settings.beam_divergence or seq.beam_divergence
             arrays, stats = compute_entry(sample, theta, settings)
