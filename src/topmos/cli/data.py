@@ -28,7 +28,7 @@ def _options(pairs: list[str] | None) -> dict[str, object]:
 
 
 def _fail(exc: Exception) -> None:
-    Console(stderr=True).print(f"[red]error:[/red] {exc}")
+    typer.echo(f"error: {exc}", err=True)
     raise typer.Exit(1)
 
 
@@ -111,7 +111,7 @@ def show(
     seq: str = typer.Option(..., "--seq", help="sequence name (e.g. 08, scene-0061)"),
     scan: int = typer.Option(0, "--scan", help="scan index within the sequence"),
     kind: str | None = typer.Option(None, help="kitti | nuscenes | custom (default: detect)"),
-    color_by: str = typer.Option("mos", help="colour points by: mos | semantic"),
+    color_by: str = typer.Option("mos", help="colour points by: mos | class"),
     option: list[str] | None = typer.Option(None, "--option", "-o", help="reader KEY=VALUE"),
 ) -> None:
     """Render one scan as a bird's-eye view with labels and boxes."""
@@ -126,7 +126,18 @@ def show(
         _fail(exc)
     from topmos.viz.bev import plot_scan_bev
 
-    plot_scan_bev(s, out, title=f"{ds.kind} {sequence.name} scan {scan}", color_by=color_by)
+    if color_by not in ("mos", "class"):
+        raise typer.BadParameter(f"--color-by must be mos or class, got {color_by!r}")
+    colors = None
+    if (color_by == "mos" and s.mos is None) or (color_by == "class" and s.semantic is None):
+        # unlabelled data (custom scans, KITTI test split): colour by height instead
+        import matplotlib
+
+        z = s.points[:, 2]
+        zn = (z - np.percentile(z, 2)) / max(float(np.ptp(z)), 1e-6)
+        colors = matplotlib.colormaps["viridis"](np.clip(zn, 0, 1))[:, :3]
+    title = f"{ds.kind} {sequence.name} scan {scan}"
+    plot_scan_bev(s, out, title=title, color_by=color_by, colors=colors)
     typer.echo(f"wrote {out}")
 
 

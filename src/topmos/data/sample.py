@@ -113,7 +113,7 @@ class SampleBuilder:
         self.min_range = float(min_range)
         window = max(n_input - 1, n_past) + n_future + 1
         self.cache_size = cache_size if cache_size is not None else window + 1
-        self._cache: OrderedDict[int, tuple[Scan, np.ndarray]] = OrderedDict()
+        self._cache: OrderedDict[int, tuple[Scan, np.ndarray, np.ndarray]] = OrderedDict()
         self._poses = sequence.poses()
         self._times = sequence.timestamps()
         self.loads = 0  # number of scans read from the sequence (for tests / benchmarks)
@@ -121,8 +121,12 @@ class SampleBuilder:
     def __len__(self) -> int:
         return len(self.sequence)
 
-    def _scan(self, i: int) -> tuple[Scan, np.ndarray]:
-        """Scan ``i`` and its min-range mask (cached)."""
+    def _scan(self, i: int) -> tuple[Scan, np.ndarray, np.ndarray]:
+        """Scan ``i``, its min-range mask and its kept points as a (3, N) float32 array (cached).
+
+        The transposed copy makes the per-sample transform a (3,3)@(3,N) product and the crop
+        tests run on contiguous rows (several times faster than on (N, 3) columns).
+        """
         hit = self._cache.get(i)
         if hit is not None:
             self._cache.move_to_end(i)
@@ -133,20 +137,26 @@ class SampleBuilder:
             keep = np.einsum("ij,ij->i", scan.points, scan.points) >= self.min_range**2
         else:
             keep = np.ones(len(scan), bool)
-        self._cache[i] = (scan, keep)
+        pts = scan.points if keep.all() else scan.points[keep]
+        entry = (scan, keep, np.ascontiguousarray(pts.T))
+        self._cache[i] = entry
         while len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
-        return scan, keep
+        return entry
 
     def _in_current(self, j: int, cur_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Points of scan j (min-range filtered) in the current frame and that scan's origin."""
-        scan, keep = self._scan(j)
-        T = cur_inv @ self._poses[j]  # sensor j -> current sensor
-        pts = scan.points[keep] if not keep.all() else scan.points
-        R = T[:3, :3].astype(np.float32)
-        t = T[:3, 3].astype(np.float32)
-        out = pts @ R.T + t
-        return out[crop_mask(out, self.crop)], T[:3, 3].copy()
+        """(Nj, 3) float32 points of scan j (min-range filtered, cropped) in the current frame,
+        and that scan's (3,) float64 sensor origin in the current frame."""
+        _, _, pts_t = self._scan(j)
+        T = cur_inv @ self._poses[j]  # sensor j -> current sensor, float64
+        out = T[:3, :3].astype(np.float32) @ pts_t
+        out += T[:3, 3].astype(np.float32)[:, None]
+        if self.crop is not None:
+            (x0, x1), (y0, y1), (z0, z1) = self.crop
+            x, y, z = out
+            m = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (z >= z0) & (z <= z1)
+            out = out[:, m]
+        return np.ascontiguousarray(out.T), T[:3, 3].copy()
 
     def __getitem__(self, k: int) -> Sample4D:
         n = len(self)
@@ -156,7 +166,7 @@ class SampleBuilder:
             raise IndexError(
                 f"sequence {self.sequence.name!r}: sample {k} out of range (0..{n - 1})"
             )
-        scan, keep = self._scan(k)
+        scan, keep, _ = self._scan(k)
         current = scan.select(keep & crop_mask(scan.points, self.crop))
         cur_inv = np.linalg.inv(self._poses[k])
 
