@@ -8,7 +8,14 @@ import numpy as np
 import pytest
 from overlap_reference import reference_overlap
 
-from topmos.geometry.overlap import FREE, OCCUPIED, UNKNOWN, OverlapSamples, temporal_overlap
+from topmos.geometry.overlap import (
+    FREE,
+    OCCUPIED,
+    UNKNOWN,
+    OverlapSamples,
+    coplanar_pairs,
+    temporal_overlap,
+)
 
 
 def _cast(origin, dirs, spheres):
@@ -244,3 +251,22 @@ def test_pairs_on_the_coplanarity_boundary(margin):
     fast = _compare(cur, adj, a, theta)
     if margin < 0:
         assert len(fast) > 0
+
+
+@pytest.mark.parametrize("name", ["forward", "turning", "lateral", "static_ego", "big_theta"])
+def test_coplanar_pairs_match_an_all_pairs_matrix(name):
+    a, yaw, theta = SCENES[name]
+    cur, adj = _scene(np.random.default_rng(zlib.crc32(name.encode())), a, yaw=yaw)
+    a = np.asarray(a, float)
+    d_i = cur / np.linalg.norm(cur, axis=1, keepdims=True)
+    d_j = (adj - a) / np.linalg.norm(adj - a, axis=1, keepdims=True)
+    if np.linalg.norm(a) < 1e-3:
+        mask = np.arccos(np.clip(d_i @ d_j.T, -1, 1)) <= theta
+    else:
+        n = np.cross(d_i, a)
+        n /= np.linalg.norm(n, axis=1, keepdims=True)
+        mask = np.abs(n @ d_j.T) <= np.sin(theta / 2)
+    want_i, want_j = np.nonzero(mask)
+    got_i, got_j = coplanar_pairs(cur, adj, a, theta, chunk_size=1000)
+    np.testing.assert_array_equal(got_i, want_i)
+    np.testing.assert_array_equal(got_j, want_j)

@@ -191,14 +191,7 @@ def temporal_overlap(
     Returns the samples (see the module docstring for every convention), sorted by
     (beam_index, adjacent_index, distance).
     """
-    cur = _check_points(current_points, "current_points")
-    adj = _check_points(adjacent_points, "adjacent_points")
-    a = np.asarray(adjacent_origin, dtype=np.float64).reshape(-1)
-    if a.shape != (3,) or not np.isfinite(a).all():
-        raise ValueError(f"temporal_overlap: adjacent_origin must be 3 finite numbers, got {a}")
-    theta = float(beam_divergence)
-    if not 0.0 < theta < np.pi / 2:
-        raise ValueError(f"temporal_overlap: beam_divergence must be in (0, pi/2) rad, got {theta}")
+    b, theta = _prepare(current_points, adjacent_points, adjacent_origin, beam_divergence)
     if not 0.0 < lambda_occ <= 1.0 or not 0.0 < min_confidence <= 1.0:
         raise ValueError(
             f"temporal_overlap: lambda_occ ({lambda_occ}) and min_confidence ({min_confidence}) "
@@ -209,22 +202,71 @@ def temporal_overlap(
     if chunk_size < 1:
         raise ValueError(f"temporal_overlap: chunk_size must be >= 1, got {chunk_size}")
 
+    if b is None:
+        return OverlapSamples.empty()
+    labeller = _Labeller(lambda_occ, max_range, min_confidence)
+    if np.linalg.norm(b.a) < STATIC_BASELINE:
+        parts = _static_samples(b, theta, labeller, chunk_size)
+    else:
+        parts = _moving_samples(b, theta, labeller, chunk_size)
+    return _assemble(parts, len(np.asarray(adjacent_points)), sort)
+
+
+def coplanar_pairs(
+    current_points: np.ndarray,
+    adjacent_points: np.ndarray,
+    adjacent_origin: np.ndarray,
+    beam_divergence: float,
+    chunk_size: int = 1 << 20,
+) -> tuple[np.ndarray, np.ndarray]:
+    """The beam pairs that :func:`temporal_overlap` samples, before any sample filter.
+
+    Moving sensor: coplanar pairs (``|n_i . d_j| <= sin(theta/2)``, all scenarios, including
+    pairs later skipped as parallel); static sensor: pairs with ``alpha <= theta``.
+    Returns (beam_index, adjacent_index) int64 arrays of equal length, sorted by
+    (beam_index, adjacent_index). Same inputs as :func:`temporal_overlap`.
+    """
+    b, theta = _prepare(current_points, adjacent_points, adjacent_origin, beam_divergence)
+    if b is None:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    labeller = _Labeller(0.9, 1.0, 0.1)  # unused for pairs
+    if np.linalg.norm(b.a) < STATIC_BASELINE:
+        parts = _static_samples(b, theta, labeller, chunk_size, pairs_only=True)
+    else:
+        parts = _moving_samples(b, theta, labeller, chunk_size, pairs_only=True)
+    if not parts:
+        return np.zeros(0, np.int64), np.zeros(0, np.int64)
+    i = np.concatenate([p[0] for p in parts]).astype(np.int64)
+    j = np.concatenate([p[1] for p in parts]).astype(np.int64)
+    order = np.argsort(i * max(len(np.asarray(adjacent_points)), 1) + j)
+    return i[order], j[order]
+
+
+def _prepare(
+    current_points: np.ndarray,
+    adjacent_points: np.ndarray,
+    adjacent_origin: np.ndarray,
+    beam_divergence: float,
+) -> tuple[_Beams | None, float]:
+    """Validated inputs as beams (None when either scan has no beam) and theta."""
+    cur = _check_points(current_points, "current_points")
+    adj = _check_points(adjacent_points, "adjacent_points")
+    a = np.asarray(adjacent_origin, dtype=np.float64).reshape(-1)
+    if a.shape != (3,) or not np.isfinite(a).all():
+        raise ValueError(f"temporal_overlap: adjacent_origin must be 3 finite numbers, got {a}")
+    theta = float(beam_divergence)
+    if not 0.0 < theta < np.pi / 2:
+        raise ValueError(f"temporal_overlap: beam_divergence must be in (0, pi/2) rad, got {theta}")
     r_i = np.linalg.norm(cur, axis=1)
     rel = adj - a
     r_j = np.linalg.norm(rel, axis=1)
     cur_ok = np.flatnonzero(r_i >= MIN_BEAM_RANGE)
     adj_ok = np.flatnonzero(r_j >= MIN_BEAM_RANGE)
     if len(cur_ok) == 0 or len(adj_ok) == 0:
-        return OverlapSamples.empty()
+        return None, theta
     d_i = cur[cur_ok] / r_i[cur_ok, None]
     d_j = rel[adj_ok] / r_j[adj_ok, None]
-    beams = _Beams(d_i, r_i[cur_ok], cur_ok, d_j, r_j[adj_ok], adj[adj_ok], adj_ok, a)
-    labeller = _Labeller(lambda_occ, max_range, min_confidence)
-    if np.linalg.norm(a) < STATIC_BASELINE:
-        parts = _static_samples(beams, theta, labeller, chunk_size)
-    else:
-        parts = _moving_samples(beams, theta, labeller, chunk_size)
-    return _assemble(parts, len(adj), sort)
+    return _Beams(d_i, r_i[cur_ok], cur_ok, d_j, r_j[adj_ok], adj[adj_ok], adj_ok, a), theta
 
 
 @dataclass
@@ -338,7 +380,9 @@ def _scenario2_samples(
     return parts
 
 
-def _moving_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: int) -> list[_Part]:
+def _moving_samples(
+    b: _Beams, theta: float, labeller: _Labeller, chunk_size: int, pairs_only: bool = False
+) -> list[_Part]:
     a = b.a
     a_norm = float(np.linalg.norm(a))
     a_hat = a / a_norm
@@ -389,6 +433,10 @@ def _moving_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: in
         gx, gy, gz = djx.take(jj), djy.take(jj), djz.take(jj)
         dot = nx.take(pos) * gx + ny.take(pos) * gy + nz.take(pos) * gz
         coplanar = np.abs(dot) <= sin_half  # the exact test, applied to every candidate
+        if pairs_only:
+            k = np.flatnonzero(coplanar)
+            parts.append((b.idx_i[cur_ext[pos[k]]], b.idx_j[jj[k]]))  # type: ignore[arg-type]
+            continue
         c = dix.take(pos) * gx + diy.take(pos) * gy + diz.take(pos) * gz
         sc1 = c < cos_t  # alpha > theta, with arccos itself near the boundary
         band = np.flatnonzero(np.abs(c - cos_t) < _ARCCOS_BAND)
@@ -432,7 +480,9 @@ def _moving_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: in
     return parts
 
 
-def _static_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: int) -> list[_Part]:
+def _static_samples(
+    b: _Beams, theta: float, labeller: _Labeller, chunk_size: int, pairs_only: bool = False
+) -> list[_Part]:
     # Cells at least as wide as the largest chord 2 sin(alpha/2) of a pair (alpha <= theta plus
     # the rounding of arccos near 1), so both directions of a pair are in neighbouring cells.
     h = 2.0 * np.sin(theta / 2.0) + 1e-7
@@ -465,5 +515,8 @@ def _static_samples(b: _Beams, theta: float, labeller: _Labeller, chunk_size: in
         c = di[:, 0] * dj[:, 0] + di[:, 1] * dj[:, 1] + di[:, 2] * dj[:, 2]
         near = np.flatnonzero(c > np.cos(theta) - 1e-6)
         pair = near[np.arccos(np.clip(c[near], -1.0, 1.0)) <= theta]
+        if pairs_only:
+            parts.append((b.idx_i[ii[pair]], b.idx_j[jj[pair]]))  # type: ignore[arg-type]
+            continue
         parts += _scenario2_samples(b, ii[pair], jj[pair], c[pair], theta, labeller, static=True)
     return parts
