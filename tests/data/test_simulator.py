@@ -55,7 +55,7 @@ def test_scans_have_the_sensor_layout(seq):
         )
 
 
-def test_moving_object_points_lie_in_their_box_and_carry_its_instance(seq):
+def _check_moving_points_in_boxes(seq, skew: bool) -> int:
     checked = 0
     for s in seq:
         b = s.boxes
@@ -63,12 +63,37 @@ def test_moving_object_points_lie_in_their_box_and_carry_its_instance(seq):
             mine = s.instance == b.instance[k]
             if mine.sum() < 3:
                 continue
-            inside = b.select(np.arange(len(b)) == k).points_inside(s.points[mine], margin=0.1)
-            assert (inside == 0).all()
+            # rolling shutter: an agent is posed up to half a sweep away from the scan time
+            margin = 0.1 + (b.speed[k] * seq.sensor.scan_period / 2 if skew else 0.0)
+            one = b.select(np.arange(len(b)) == k)
+            assert (one.points_inside(s.points[mine], margin=margin) == 0).all()
             assert (s.semantic[mine] == b.cls[k]).all()
             assert (s.mos[mine] == MOS_MOVING).all()
             checked += 1
-    assert checked >= 20
+    return checked
+
+
+def test_moving_object_points_lie_in_their_box_and_carry_its_instance(seq):
+    assert _check_moving_points_in_boxes(seq, skew=True) >= 20
+    # without the rolling shutter the points lie in the box up to range noise
+    sensor = get_sensor("nuscenes-small").model_copy(update={"time_skew_sectors": 1})
+    assert _check_moving_points_in_boxes(simulate_sequence(sensor, 4, seed=5), skew=False) >= 3
+
+
+def test_rolling_shutter_skews_moving_objects_only():
+    base = get_sensor("nuscenes-small")
+    a = simulate_sequence(base.model_copy(update={"time_skew_sectors": 1}), 2, seed=8)[1]
+    b = simulate_sequence(base, 2, seed=8)[1]
+    static = (a.instance == 0) & ~a.ego_mask
+    static_b = (b.instance == 0) & ~b.ego_mask
+    # static structure is untouched where no agent occludes it differently
+    assert abs(int(static.sum()) - int(static_b.sum())) < 0.02 * static.sum()
+    moved = 0
+    for inst in np.unique(a.instance[a.mos == MOS_MOVING]):
+        pa, pb = a.points[a.instance == inst], b.points[b.instance == inst]
+        if len(pa) > 10 and len(pb) > 10:
+            moved += np.linalg.norm(pa.mean(0) - pb.mean(0)) > 0.02
+    assert moved >= 2
 
 
 def test_no_ray_passes_through_an_object(seq):

@@ -144,3 +144,22 @@ def test_nearest_hits_keeps_the_nearest_per_ray():
     tb, kb = nearest_hits(ray, t, prim, 4)
     assert tb.tolist() == [3.0, np.inf, 2.0, np.inf]
     assert kb.tolist() == [11, -1, 14, -1]
+
+
+def test_grid_candidates_column_window_restricts_pairs():
+    el = np.deg2rad(np.linspace(-20, 10, 8))
+    n_cols = 36
+    # box straddling azimuth 0 (columns 35, 0, 1) and one at 90 deg
+    center = np.array([[10.0, 0.0, 0.0], [0.0, 10.0, 0.0]])
+    half = np.array([[0.5, 2.5, 2.0], [0.5, 0.5, 2.0]])
+    corners = box_corners(center, half, np.zeros(2))
+    ray, prim = grid_candidates(corners, el, n_cols)
+    cols0 = set((ray[prim == 0] // len(el)).tolist())
+    assert cols0 == {35, 0, 1}
+    window = np.array([[0, 2], [0, 5]])  # keeps columns 0, 1 of box 0; nothing of box 1
+    ray_w, prim_w = grid_candidates(corners, el, n_cols, col_window=window)
+    assert set((ray_w // len(el)).tolist()) == {0, 1} and set(prim_w.tolist()) == {0}
+    wrap = np.array([[30, 36], [9, 10]])  # column 35 only; column 9 of box 1
+    ray_x, prim_x = grid_candidates(corners, el, n_cols, col_window=wrap)
+    assert set((ray_x[prim_x == 0] // len(el)).tolist()) == {35}
+    assert set((ray_x[prim_x == 1] // len(el)).tolist()) == {9}

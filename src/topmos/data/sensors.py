@@ -54,6 +54,9 @@ class SensorConfig(Config):
     intensity_scale: float = 1.0
     #: per-point fields of the dataset's point files (informational; the writers own the layout)
     point_fields: tuple[str, ...] = ("x", "y", "z", "intensity")
+    #: rolling shutter: agents are posed at the firing time of each of this many azimuth sectors
+    #: (1: every column at the scan timestamp); static structure is motion-compensated exactly
+    time_skew_sectors: int = 8
     #: ego body box seen by the sensor, vehicle frame: (centre x, length, width, top height);
     #: its bottom is 0.3 m above ground
     ego_body: tuple[float, float, float, float] = (1.04, 1.9, 1.45, 1.50)
@@ -81,6 +84,8 @@ class SensorConfig(Config):
             )
         if not 0.0 <= self.dropout < 1.0:
             raise ValueError(f"dropout must be in [0, 1), got {self.dropout}")
+        if self.time_skew_sectors < 1:
+            raise ValueError(f"time_skew_sectors must be >= 1, got {self.time_skew_sectors}")
         if self.keyframe_every < 1:
             raise ValueError(f"keyframe_every must be >= 1, got {self.keyframe_every}")
         if self.range_noise < 0 or self.beam_divergence < 0:

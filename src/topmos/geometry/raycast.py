@@ -172,12 +172,15 @@ def grid_candidates(
     n_cols: int,
     margin: float = 1e-3,
     max_pairs: int = 50_000_000,
+    col_window: np.ndarray | None = None,
 ) -> tuple[np.ndarray, np.ndarray]:
     """Broad phase for a spinning sensor at the origin: candidate (ray, primitive) pairs.
 
     corners: (K, C, 3) points whose convex hull contains each primitive, in the sensor frame.
     elevations: (B,) ascending beam elevations (rad); column c has azimuth ``2 pi c / n_cols``.
     Rays are numbered column-major, ``ray = c * B + b``.
+    col_window: optional (K, 2) int column range [start, stop) with 0 <= start <= stop <= n_cols
+    per primitive; only columns inside it are paired (a rolling-shutter sector, say).
     Returns (ray (P,) int64, prim (P,) int64), every pair whose ray could hit the primitive.
     """
     k = len(corners)
@@ -208,18 +211,31 @@ def grid_candidates(
     full = (hmin <= 1e-9) | (a1 - a0 >= np.pi)  # origin above/inside: every column
     c0 = np.where(full, 0, c0)
     nck = np.where(full, n_cols, nck)
+    if col_window is not None:
+        # intersect the circular interval [c0, c0 + nck) with the window (shifted by -W, 0, W):
+        # at most two pieces per primitive, each becomes its own row
+        win = np.asarray(col_window, dtype=np.int64)
+        shifts = np.array([-n_cols, 0, n_cols], dtype=np.int64)
+        lo = np.maximum(c0[:, None], win[:, :1] + shifts)
+        hi = np.minimum((c0 + nck)[:, None], win[:, 1:2] + shifts)
+        keep = hi > lo
+        rows = np.nonzero(keep)[0]
+        c0, nck, nbk, b0 = lo[keep], (hi - lo)[keep], nbk[rows], b0[rows]
+        owner = rows
+    else:
+        owner = np.arange(k, dtype=np.int64)
     nbk = np.where(nck > 0, nbk, 0)
     counts = nck * nbk
     total = int(counts.sum())
     if total > max_pairs:
         raise MemoryError(f"grid_candidates: {total} pairs exceed max_pairs={max_pairs}")
-    prim = np.repeat(np.arange(k, dtype=np.int64), counts)
+    row = np.repeat(np.arange(len(counts), dtype=np.int64), counts)
     start = np.cumsum(counts) - counts
-    local = np.arange(total, dtype=np.int64) - start[prim]
-    nb_p = nbk[prim]
-    col = (c0[prim] + local // nb_p) % n_cols
-    beam = b0[prim] + local % nb_p
-    return col * nb + beam, prim
+    local = np.arange(total, dtype=np.int64) - start[row]
+    nb_p = nbk[row]
+    col = (c0[row] + local // nb_p) % n_cols
+    beam = b0[row] + local % nb_p
+    return col * nb + beam, owner[row]
 
 
 def nearest_hits(

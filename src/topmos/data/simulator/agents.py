@@ -90,7 +90,8 @@ class Agents:
     """A agents (instance ids 1..A) with their part primitives and sampled trajectories.
 
     cls (A,) int16, instance (A,) int32, size (A, 3) box length/width/height, refl (A,),
-    X/Y/YAW/SPEED (A, T) on the grid ``t0 + dt * k``.
+    X/Y/YAW/SPEED (A, T) on the grid ``t0 + dt * k`` (t0 < 0: a rolling-shutter sector of the
+    first sweep fires before its timestamp).
     Parts (P primitives): part_agent (P,), part_kind (P,) PART_BOX/PART_CYL, part_off (P, 2)
     xy offset in the agent frame, part_half (P, 2) half length/width (boxes) or (radius, radius),
     part_z (P, 2) z0, z1 above the agent's base.
@@ -105,6 +106,7 @@ class Agents:
     YAW: np.ndarray
     SPEED: np.ndarray
     dt: float
+    t0: float
     part_agent: np.ndarray
     part_kind: np.ndarray
     part_off: np.ndarray
@@ -117,7 +119,7 @@ class Agents:
     def state(self, time: float, ground: Ground) -> AgentState:
         """Interpolated state of every agent at ``time`` (s from the sequence start)."""
         T = self.X.shape[1]
-        f = np.clip(time / self.dt, 0.0, T - 1 - 1e-9)
+        f = np.clip((time - self.t0) / self.dt, 0.0, T - 1 - 1e-9)
         i = int(f)
         w = f - i
         j = min(i + 1, T - 1)
@@ -137,7 +139,11 @@ class Agents:
         return AgentState(x=x, y=y, z=z, yaw=yaw, speed=speed, velocity=vel, mos=mos)
 
     def group_mask(self, group: str) -> np.ndarray:
-        return np.array([CLASS_GROUP[int(c)] == group for c in self.cls], dtype=bool)
+        """(A,) bool: agents of class group ``group`` (cached)."""
+        cache = self.__dict__.setdefault("_group_masks", {})
+        if group not in cache:
+            cache[group] = np.array([CLASS_GROUP[int(c)] == group for c in self.cls], dtype=bool)
+        return cache[group]
 
 
 class _Builder:
@@ -162,7 +168,7 @@ class _Builder:
             e = np.zeros((0, T))
             return Agents(
                 np.zeros(0, np.int16), np.zeros(0, np.int32), np.zeros((0, 3)), np.zeros(0),
-                e, e, e, e, float(self.t[1] - self.t[0]), np.zeros(0, np.int64),
+                e, e, e, e, float(self.t[1] - self.t[0]), float(self.t[0]), np.zeros(0, np.int64),
                 np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros((0, 2)), np.zeros((0, 2)),
             )  # fmt: skip
 
@@ -182,6 +188,7 @@ class _Builder:
             YAW=stack(5),
             SPEED=stack(6),
             dt=float(self.t[1] - self.t[0]),
+            t0=float(self.t[0]),
             part_agent=p[:, 0].astype(np.int64),
             part_kind=p[:, 1].astype(np.int64),
             part_off=p[:, 2:4].copy(),

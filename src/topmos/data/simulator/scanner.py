@@ -84,7 +84,8 @@ def build_world(sensor: SensorConfig, n_scans: int, seed: int, cfg: WorldConfig)
     rng = np.random.default_rng([seed, 0])
     duration = (n_scans - 1) * sensor.scan_period
     dt = min(0.02, sensor.scan_period / 2)
-    t_grid = np.arange(int(np.ceil(duration / dt)) + 2) * dt
+    n_pre = int(np.ceil(sensor.scan_period / dt)) + 1  # rolling shutter reaches before t = 0
+    t_grid = (np.arange(int(np.ceil(duration / dt)) + 2 + 2 * n_pre) - n_pre) * dt
     lane_y = -0.5 * cfg.lane_width
     slope = float(rng.uniform(-cfg.max_slope, cfg.max_slope))
     ego_x, ego_v = ego_trajectory(cfg, rng, t_grid, lane_y)
@@ -143,48 +144,65 @@ class _Caster:
         dirs_w = self.dirs_s @ R.T
         reach = s.max_range + 1.0
 
-        # --- primitives of this sweep: static ones in range + the agents' parts at time ---
+        # --- primitives of this sweep: static ones in range + the agents' parts ---
         st = w.static
         ag = w.agents
-        state = ag.state(time, w.ground)
-        kb = ag.part_kind == PART_BOX
-        kc = ag.part_kind == PART_CYL
+        state = ag.state(time, w.ground)  # labels and boxes: the pose at the scan timestamp
         pa = ag.part_agent
-        cy, sy = np.cos(state.yaw[pa]), np.sin(state.yaw[pa])
-        px = state.x[pa] + cy * ag.part_off[:, 0] - sy * ag.part_off[:, 1]
-        py = state.y[pa] + sy * ag.part_off[:, 0] + cy * ag.part_off[:, 1]
-        pz0 = state.z[pa] + ag.part_z[:, 0]
-        pz1 = state.z[pa] + ag.part_z[:, 1]
-
+        px, py, _, _, _ = self._parts(state)
         sb = (
             np.hypot(st.box_center[:, 0] - o[0], st.box_center[:, 1] - o[1]) - self.st_box_reach
             < reach
         )
         sc = np.hypot(st.cyl_xy[:, 0] - o[0], st.cyl_xy[:, 1] - o[1]) - self.st_cyl_reach < reach
-        ab = kb & (np.hypot(px - o[0], py - o[1]) < reach + 6.0)
-        ac = kc & (np.hypot(px - o[0], py - o[1]) < reach + 1.0)
+        near = np.hypot(px - o[0], py - o[1]) < reach + 6.0
+        ab = near & (ag.part_kind == PART_BOX)
+        ac = near & (ag.part_kind == PART_CYL)
+        # rolling shutter: column c fires at time + ((c + 0.5) / W - 0.5) * period; agents are
+        # placed at the mid-time of each of S azimuth sectors and cast only in that sector, so
+        # moving objects are skewed by their own motion while static structure is not
+        n_sec = max(1, s.time_skew_sectors)
+        bounds = (np.arange(n_sec + 1) * self.n_c) // n_sec
+        sec_b, sec_c = [], []
+        for k in range(n_sec):
+            tk = time + ((k + 0.5) / n_sec - 0.5) * s.scan_period if n_sec > 1 else time
+            sk = ag.state(tk, w.ground) if n_sec > 1 else state
+            qx, qy, qz0, qz1, qyaw = self._parts(sk)
+            sec_b.append((qx[ab], qy[ab], qz0[ab], qz1[ab], qyaw[ab]))
+            sec_c.append((qx[ac], qy[ac], qz0[ac], qz1[ac]))
+        bx, by, bz0, bz1, byaw = (np.concatenate(v) for v in zip(*sec_b, strict=True))
+        cx, cyy, cz0, cz1 = (np.concatenate(v) for v in zip(*sec_c, strict=True))
+        pab = np.tile(pa[ab], n_sec)
+        pac = np.tile(pa[ac], n_sec)
+        win_b = np.repeat(np.stack([bounds[:-1], bounds[1:]], 1), int(ab.sum()), axis=0)
+        win_c = np.repeat(np.stack([bounds[:-1], bounds[1:]], 1), int(ac.sum()), axis=0)
+        n_sb, n_sc = int(sb.sum()), int(sc.sum())
+        full_b = np.tile([0, self.n_c], (n_sb, 1))
+        full_c = np.tile([0, self.n_c], (n_sc, 1))
 
-        b_center = np.concatenate(
-            [st.box_center[sb], np.column_stack([px[ab], py[ab], (pz0[ab] + pz1[ab]) / 2])]
-        )
+        b_center = np.concatenate([st.box_center[sb], np.column_stack([bx, by, (bz0 + bz1) / 2])])
         b_half = np.concatenate(
-            [st.box_half[sb], np.column_stack([ag.part_half[ab], (pz1[ab] - pz0[ab]) / 2])]
+            [
+                st.box_half[sb],
+                np.column_stack(
+                    [ag.part_half[np.tile(np.flatnonzero(ab), n_sec)], (bz1 - bz0) / 2]
+                ),
+            ]
         )
-        b_yaw = np.concatenate([st.box_yaw[sb], state.yaw[pa[ab]]])
-        c_xy = np.concatenate([st.cyl_xy[sc], np.column_stack([px[ac], py[ac]])])
-        c_r = np.concatenate([st.cyl_radius[sc], ag.part_half[ac, 0]])
-        c_z0 = np.concatenate([st.cyl_z0[sc], pz0[ac]])
-        c_z1 = np.concatenate([st.cyl_z1[sc], pz1[ac]])
+        b_yaw = np.concatenate([st.box_yaw[sb], byaw])
+        c_xy = np.concatenate([st.cyl_xy[sc], np.column_stack([cx, cyy])])
+        c_r = np.concatenate(
+            [st.cyl_radius[sc], ag.part_half[np.tile(np.flatnonzero(ac), n_sec), 0]]
+        )
+        c_z0 = np.concatenate([st.cyl_z0[sc], cz0])
+        c_z1 = np.concatenate([st.cyl_z1[sc], cz1])
 
         # per-primitive labels: static stuff has instance 0 and is static
-        n_sb, n_sc = int(sb.sum()), int(sc.sum())
-        agent_of = np.concatenate([np.full(n_sb, -1), pa[ab], np.full(n_sc, -1), pa[ac]])
+        agent_of = np.concatenate([np.full(n_sb, -1), pab, np.full(n_sc, -1), pac])
         is_agent = agent_of >= 0
         ai = np.where(is_agent, agent_of, 0)
-        lab_cls = np.concatenate([st.box_cls[sb], ag.cls[pa[ab]], st.cyl_cls[sc], ag.cls[pa[ac]]])
-        lab_refl = np.concatenate(
-            [st.box_refl[sb], ag.refl[pa[ab]], st.cyl_refl[sc], ag.refl[pa[ac]]]
-        )
+        lab_cls = np.concatenate([st.box_cls[sb], ag.cls[pab], st.cyl_cls[sc], ag.cls[pac]])
+        lab_refl = np.concatenate([st.box_refl[sb], ag.refl[pab], st.cyl_refl[sc], ag.refl[pac]])
         lab_inst = np.where(is_agent, ag.instance[ai] if len(ag) else 0, 0).astype(np.int32)
         lab_mos = np.where(is_agent, state.mos[ai] if len(ag) else 0, MOS_STATIC).astype(np.int8)
 
@@ -198,8 +216,12 @@ class _Caster:
                 cylinder_corners(c_xy[n_sc:], c_r[n_sc:], c_z0[n_sc:], c_z1[n_sc:]),
             ]
         )
-        rb, kbx = grid_candidates((corners_b - o) @ R, self.el, self.n_c)
-        rc, kcy = grid_candidates((corners_c - o) @ R, self.el, self.n_c)
+        rb, kbx = grid_candidates(
+            (corners_b - o) @ R, self.el, self.n_c, col_window=np.concatenate([full_b, win_b])
+        )
+        rc, kcy = grid_candidates(
+            (corners_c - o) @ R, self.el, self.n_c, col_window=np.concatenate([full_c, win_c])
+        )
         tb = ray_box_pairs(o, dirs_w[rb], b_center[kbx], b_half[kbx], b_yaw[kbx])
         tc = ray_cylinder_pairs(o, dirs_w[rc], c_xy[kcy], c_r[kcy], c_z0[kcy], c_z1[kcy])
         n_rays = len(self.dirs_s)
@@ -218,7 +240,6 @@ class _Caster:
         from_obj = hit & ~from_ego & (t_obj == t)
         from_gnd = hit & ~from_ego & ~from_obj
 
-        n_b = len(b_center)
         # map global primitive index (boxes then cylinders) to label rows (boxes: static, agent;
         # cylinders: static, agent) -- the label arrays are laid out in the same order
         cls = np.full(n_rays, Cls.UNLABELED, dtype=np.int16)
@@ -226,7 +247,6 @@ class _Caster:
         mos = np.zeros(n_rays, dtype=np.int8)
         refl = np.zeros(n_rays)
         k = k_obj[from_obj]
-        assert n_b == n_sb + int(ab.sum())
         cls[from_obj] = lab_cls[k]
         inst[from_obj] = lab_inst[k]
         mos[from_obj] = lab_mos[k]
@@ -268,6 +288,15 @@ class _Caster:
             name=name,
             extras={"ring": (idx % self.n_b).astype(np.int16)},
         )
+
+    def _parts(self, state) -> tuple[np.ndarray, ...]:
+        """World x, y, z0, z1, yaw (P,) of every agent part for one agent state."""
+        ag = self.w.agents
+        pa = ag.part_agent
+        c, sn = np.cos(state.yaw[pa]), np.sin(state.yaw[pa])
+        px = state.x[pa] + c * ag.part_off[:, 0] - sn * ag.part_off[:, 1]
+        py = state.y[pa] + sn * ag.part_off[:, 0] + c * ag.part_off[:, 1]
+        return px, py, state.z[pa] + ag.part_z[:, 0], state.z[pa] + ag.part_z[:, 1], state.yaw[pa]
 
     def _boxes(self, state, o: np.ndarray, pose: np.ndarray, reach: float) -> Boxes:
         ag = self.w.agents

@@ -154,7 +154,7 @@ class Ground:
         self.rw = cfg.road_half_width
         self.frontage = cfg.frontage_y
         self.curb = cfg.curb_height
-        self.cross = np.asarray(cross_streets, dtype=np.float64)
+        self.cross = np.sort(np.asarray(cross_streets, dtype=np.float64))
         self.cross_half = cfg.cross_street_width / 2
         self.lane_w = cfg.lane_width
         self.lanes_half = cfg.lanes_half_width
@@ -164,9 +164,16 @@ class Ground:
         return self.slope * x + np.where(self._road_zone(x, y), 0.0, self.curb)
 
     def _in_cross(self, x: np.ndarray) -> np.ndarray:
-        if len(self.cross) == 0:
-            return np.zeros(np.shape(x), dtype=bool)
-        return (np.abs(x[..., None] - self.cross) < self.cross_half).any(-1)
+        """(N,) bool: x within a cross street (self.cross is sorted)."""
+        x = np.asarray(x, dtype=np.float64)
+        n = len(self.cross)
+        if n == 0:
+            return np.zeros(x.shape, dtype=bool)
+        i = np.searchsorted(self.cross, x)
+        lo = self.cross[np.clip(i - 1, 0, n - 1)]
+        hi = self.cross[np.clip(i, 0, n - 1)]
+        with np.errstate(invalid="ignore"):
+            return (np.abs(x - lo) < self.cross_half) | (np.abs(x - hi) < self.cross_half)
 
     def _road_zone(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         return (np.abs(y) <= self.rw) | self._in_cross(x)
