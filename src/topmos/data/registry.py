@@ -88,7 +88,8 @@ def open_dataset(path: Path | str, kind: str | None = None, **options: Any) -> D
     """Open the dataset in ``path`` (auto-detected unless ``kind`` is given).
 
     options go to the reader: kitti ``splits``, ``beam_divergence``; nuscenes ``version``,
-    ``label_cache``, ``lidarseg``; custom ``poses``, ``beam_divergence``, ``scan_period``.
+    ``label_cache``, ``beam_divergence``, ``verbose``; custom ``poses``, ``beam_divergence``,
+    ``scan_period``. Raises :class:`~topmos.data.readers.DatasetError` naming the folder.
     """
     root = Path(path)
     if kind is None:

@@ -250,7 +250,10 @@ class CustomSequence(Sequence):
             )
         times = self.folder / "times.txt"
         if times.is_file():
-            t = np.array([float(v) for v in times.read_text().split()])
+            try:
+                t = np.array([float(v) for v in times.read_text().split()])
+            except ValueError as exc:
+                raise DatasetError(f"{times}: times are not numeric") from exc
             if len(t) != len(self.files):
                 raise DatasetError(f"{times}: {len(t)} times but {len(self.files)} scans")
             self._times = t
