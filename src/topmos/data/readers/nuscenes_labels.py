@@ -14,7 +14,9 @@ barriers, debris, animals) use the human thresholds.
 Per point, with lidarseg labels: a point inside a box (devkit ``points_in_box``) takes the box's
 state only if its lidarseg class is the box's category (the box is enlarged by
 :data:`BOX_MARGIN` on each side for this test, as range noise scatters an object's returns a few
-cm outside its tight box); object-class points outside a matching
+cm outside its tight box; a moving box is also swept along its velocity over
+:data:`SHUTTER_WINDOW`, as its returns are spread along its path during the 50 ms sweep: first the
+annotated boxes claim points, then the swept ones); object-class points outside a matching
 box and ``noise`` points are unknown; static lidarseg classes (flat.*, static.*,
 static_object.bicycle_rack) are static; ``vehicle.ego`` (31) points are moving when the ego speed
 (central difference of the neighbouring LiDAR sample_data ego poses) is > 1.0 m/s, static when
@@ -48,7 +50,7 @@ from topmos.data.classes import (
 )
 
 #: bump when the rule changes: caches written by another rule are recomputed
-LABEL_RULE = "top-appendix-v1"
+LABEL_RULE = "top-appendix-v2"
 
 MOVING_ATTRIBUTES = frozenset({"vehicle.moving", "pedestrian.moving"})
 STATIC_ATTRIBUTES = frozenset(
@@ -68,6 +70,10 @@ STATIC_LIDARSEG = np.array(
 #: noise (~2 cm, 1 sigma) puts an object's own returns a few cm outside its tight box; the lidarseg
 #: class check keeps the enlarged box from taking road or other objects' points
 BOX_MARGIN = 0.1
+#: seconds around the annotation time over which an object's returns were captured: a 20 Hz
+#: sweep lasts 0.05 s and the LiDAR timestamp marks its end (real nuScenes) or middle (the
+#: simulator); +-0.05 s covers both
+SHUTTER_WINDOW = (-0.05, 0.05)
 #: ego footprint in the ego frame (x fwd from the rear axle, y left, z up from the ground), m:
 #: (xmin, xmax, ymin, ymax, zmin, zmax); used only when there are no lidarseg labels
 EGO_BOX = (-1.0, 3.4, -1.0, 1.0, -0.5, 2.3)
@@ -135,13 +141,16 @@ def keyframe_labels(
     instance_ids: dict[str, int],
     boxes: list[Any] | None = None,
     box_margin: float = BOX_MARGIN,
+    shutter_window: tuple[float, float] | None = SHUTTER_WINDOW,
 ) -> KeyframeLabels:
     """Apply the refinement rule to one keyframe.
 
     points: (N, 3) LIDAR_TOP frame; lidarseg: (N,) uint8 32-class indices or None;
     instance_ids: instance token -> scene instance id; boxes: devkit boxes in the sensor frame
     (``nusc.get_sample_data(sd_token)[1]``), fetched when None; box_margin: metres added on every
-    side of a box when lidarseg labels are available (see :data:`BOX_MARGIN`).
+    side of a box when lidarseg labels are available (see :data:`BOX_MARGIN`); shutter_window:
+    (s, s) times relative to the box time over which a moving box is swept along its velocity
+    to catch its rolling-shutter-smeared returns (lidarseg only; None disables it).
     """
     from nuscenes.utils.geometry_utils import points_in_box
 
@@ -174,25 +183,61 @@ def keyframe_labels(
     mos[ego_mask] = ego_state
     cat_index = {name: i for i, name in enumerate(NUSC_LIDARSEG_NAMES)}
     pts_t = points.T.astype(np.float64)
-    tokens, states, speeds = [], [], []
+    # global -> sensor rotation, to bring box velocities into the frame of the boxes
+    sd = nusc.get("sample_data", sd_token)
+    from pyquaternion import Quaternion
+
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    ep = nusc.get("ego_pose", sd["ego_pose_token"])
+    R_sg = (
+        Quaternion(cs["rotation"]).rotation_matrix.T @ Quaternion(ep["rotation"]).rotation_matrix.T
+    )
+    tokens, states, speeds, inst_ids, vels, cats = [], [], [], [], [], []
     for box in boxes:
         ann = nusc.get("sample_annotation", box.token)
         attrs = [nusc.get("attribute", t)["name"] for t in ann["attribute_tokens"]]
-        speed = float(np.linalg.norm(nusc.box_velocity(box.token)[:2]))
-        state = box_state(box.name, attrs, speed)
+        v = nusc.box_velocity(box.token)
+        speed = float(np.linalg.norm(v[:2]))
         tokens.append(box.token)
-        states.append(state)
+        states.append(box_state(box.name, attrs, speed))
         speeds.append(speed)
-        test_box = box
-        if lidarseg is not None and box_margin > 0:
-            test_box = box.copy()
-            test_box.wlh = np.asarray(box.wlh, np.float64) + 2.0 * box_margin
-        inside = points_in_box(test_box, pts_t) & ~assigned & ~ego_mask
+        inst_ids.append(instance_ids.get(ann["instance_token"], 0))
+        vels.append(R_sg @ v if np.isfinite(v).all() else np.zeros(3))
+        cats.append(cat_index.get(box.name, -1))
+
+    def assign(b: int, inside: np.ndarray) -> None:
+        inside &= ~assigned & ~ego_mask
         if lidarseg is not None:
-            inside &= lidarseg == cat_index.get(box.name, -1)
-        mos[inside] = state
-        instance[inside] = instance_ids.get(ann["instance_token"], 0)
-        assigned |= inside
+            inside &= lidarseg == cats[b]
+        mos[inside] = states[b]
+        instance[inside] = inst_ids[b]
+        assigned[inside] = True
+
+    use_margin = lidarseg is not None and box_margin > 0
+    # pass 1: the annotated boxes (slightly enlarged when the lidarseg class check is available)
+    for b, box in enumerate(boxes):
+        test = box
+        if use_margin:
+            test = box.copy()
+            test.wlh = np.asarray(box.wlh, np.float64) + 2.0 * box_margin
+        assign(b, points_in_box(test, pts_t))
+    # pass 2 (lidarseg only): a moving object's returns are spread along its path over the sweep
+    # (rolling shutter), so also test the box shifted along its velocity over shutter_window,
+    # in steps no longer than 2 * box_margin so that the enlarged copies overlap
+    if use_margin and shutter_window is not None:
+        t0, t1 = shutter_window
+        for b, box in enumerate(boxes):
+            reach = float(np.linalg.norm(vels[b][:2])) * max(abs(t0), abs(t1))
+            if reach < box_margin:
+                continue
+            n_steps = int(np.ceil(np.linalg.norm(vels[b][:2]) * (t1 - t0) / (2 * box_margin))) + 1
+            hit = np.zeros(len(points), bool)
+            for tau in np.linspace(t0, t1, n_steps):
+                test = box.copy()
+                test.wlh = np.asarray(box.wlh, np.float64) + 2.0 * box_margin
+                test.translate(vels[b] * tau)
+                hit |= points_in_box(test, pts_t)
+            assign(b, hit)
     return KeyframeLabels(
         mos=mos,
         instance=instance,
