@@ -218,13 +218,14 @@ def coplanar_pairs(
     adjacent_origin: np.ndarray,
     beam_divergence: float,
     chunk_size: int = 1 << 20,
+    sort: bool = True,
 ) -> tuple[np.ndarray, np.ndarray]:
     """The beam pairs that :func:`temporal_overlap` samples, before any sample filter.
 
     Moving sensor: coplanar pairs (``|n_i . d_j| <= sin(theta/2)``, all scenarios, including
     pairs later skipped as parallel); static sensor: pairs with ``alpha <= theta``.
     Returns (beam_index, adjacent_index) int64 arrays of equal length, sorted by
-    (beam_index, adjacent_index). Same inputs as :func:`temporal_overlap`.
+    (beam_index, adjacent_index) (unless ``sort=False``). Same inputs as :func:`temporal_overlap`.
     """
     b, theta = _prepare(current_points, adjacent_points, adjacent_origin, beam_divergence)
     if b is None:
@@ -238,6 +239,8 @@ def coplanar_pairs(
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     i = np.concatenate([p[0] for p in parts]).astype(np.int64)
     j = np.concatenate([p[1] for p in parts]).astype(np.int64)
+    if not sort:
+        return i, j
     order = np.argsort(i * max(len(np.asarray(adjacent_points)), 1) + j)
     return i[order], j[order]
 

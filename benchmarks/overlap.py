@@ -1,0 +1,168 @@
+"""TOP pre-processing speed on one full-resolution keyframe with 12 adjacent scans, ONE core.
+
+    python benchmarks/overlap.py [--preset nuscenes] [--seed 0] [--keyframe 6] [--skip-brute]
+
+Simulates 13 keyframes (2 Hz) of the synthetic street, builds the 4D sample of keyframe 6
+(6 past + 6 future adjacent scans, default crop) and prints:
+* points per scan, coplanar pairs found and samples per class (before / after capping);
+* seconds per keyframe of the fast path (pencil-window search; the pipeline's compute_entry and
+  temporal_overlap with sorted output), run in a child process whose peak RSS is reported;
+* the vectorized all-pairs brute force (the authors' approach: every current beam against every
+  adjacent beam in chunks, then the same sample formulas), timed on one adjacent scan and scaled
+  to 12, and whether it finds exactly the same pairs;
+* the cache entry size at the default caps.
+Targets (issue 4): >= 20x faster than the brute force, < 5 s per keyframe, < 2 GB, <= 4 MB/keyframe.
+"""
+
+from __future__ import annotations
+
+import os
+
+for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMEXPR_NUM_THREADS"):
+    os.environ[_var] = "1"
+
+import argparse  # noqa: E402
+import multiprocessing as mp  # noqa: E402
+import resource  # noqa: E402
+import time  # noqa: E402
+
+import numpy as np  # noqa: E402
+
+from topmos.data.overlap_cache import PreprocessSettings, compute_entry, encode_entry  # noqa: E402
+from topmos.data.sample import SampleBuilder  # noqa: E402
+from topmos.data.simulator import simulate_keyframes  # noqa: E402
+from topmos.geometry.overlap import (  # noqa: E402
+    LABEL_NAMES,
+    PARALLEL_EPS,
+    coplanar_pairs,
+    temporal_overlap,
+)
+
+
+def brute_force_pairs(
+    cur: np.ndarray, adj: np.ndarray, a: np.ndarray, theta: float, rows: int = 256
+):
+    """All-pairs coplanarity search in chunks of current beams (N x M dot products)."""
+    cur = cur.astype(np.float64)
+    d_i = cur / np.linalg.norm(cur, axis=1, keepdims=True)
+    rel = adj.astype(np.float64) - a
+    d_j = rel / np.linalg.norm(rel, axis=1, keepdims=True)
+    n = np.cross(d_i, a)
+    nn = np.linalg.norm(n, axis=1)
+    ok = nn > PARALLEL_EPS * np.linalg.norm(a)
+    n[ok] /= nn[ok, None]
+    n[~ok] = np.nan
+    s = np.sin(theta / 2)
+    out_i, out_j = [], []
+    dT = np.ascontiguousarray(d_j.T)
+    for r0 in range(0, len(cur), rows):
+        m = np.abs(n[r0 : r0 + rows] @ dT) <= s
+        i, j = np.nonzero(m)
+        out_i.append(i + r0)
+        out_j.append(j)
+    return np.concatenate(out_i), np.concatenate(out_j)
+
+
+def _fast_child(sample, theta, settings, q) -> None:
+    t0 = time.perf_counter()
+    arrays, stats = compute_entry(sample, theta, settings)
+    t_entry = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    n_sorted = sum(
+        len(temporal_overlap(sample.current.points, a.points, a.origin, theta))
+        for a in sample.adjacent
+    )
+    t_sorted = time.perf_counter() - t0
+    header = {"key": "bench", "sequence": sample.sequence, "index": sample.index, "stats": stats}
+    size = len(encode_entry(header, arrays))
+    q.put((t_entry, t_sorted, n_sorted, stats, size))
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--preset", default="nuscenes")
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--keyframe", type=int, default=6)
+    ap.add_argument("--skip-brute", action="store_true")
+    args = ap.parse_args()
+    try:
+        os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
+    except (AttributeError, OSError):
+        pass
+    t0 = time.perf_counter()
+    seq = simulate_keyframes(args.preset, args.keyframe + 7, args.seed)
+    print(f"simulated {len(seq)} keyframes of {args.preset!r} in {time.perf_counter() - t0:.1f} s")
+    settings = PreprocessSettings()
+    theta = seq.beam_divergence
+    sample = SampleBuilder(seq, n_input=1, n_past=6, n_future=6)[args.keyframe]
+    cur = sample.current.points
+    print(
+        f"keyframe {args.keyframe}: {len(cur)} current points (cropped), "
+        f"{len(sample.adjacent)} adjacent scans of {np.mean([len(a.points) for a in sample.adjacent]):.0f} "
+        f"points, theta {theta} rad"
+    )
+
+    # pairs (fast search only)
+    t0 = time.perf_counter()
+    n_pairs = [
+        len(coplanar_pairs(cur, a.points, a.origin, theta, sort=False)[0]) for a in sample.adjacent
+    ]
+    t_pairs = time.perf_counter() - t0
+    print(f"coplanar pairs: {sum(n_pairs):,} in total ({np.mean(n_pairs):,.0f} per adjacent scan)")
+    print(f"  pencil-window pair search: {t_pairs:.2f} s for all 12 adjacent scans")
+
+    # fast path in a child process (its peak RSS is the per-worker memory)
+    ctx = mp.get_context("fork")
+    q = ctx.Queue()
+    proc = ctx.Process(target=_fast_child, args=(sample, theta, settings, q))
+    proc.start()
+    t_entry, t_sorted, n_sorted, stats, size = q.get()
+    proc.join()
+    peak = resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 2**20  # KiB -> GiB
+    b, a_ = stats["before"], stats["after"]
+    total = sum(b.values())
+    print(
+        f"samples: {total:,} before capping; per class (before -> stored at k_free=10, k_unknown=5):"
+    )
+    for n in LABEL_NAMES:
+        print(f"  {n:9s} {b[n]:>11,} ({100 * b[n] / max(total, 1):5.1f} %) -> {a_[n]:>9,}")
+    print("fast path, one keyframe (12 adjacent scans), one core:")
+    print(f"  pipeline compute_entry (search + samples + capping): {t_entry:.2f} s")
+    print(
+        f"  temporal_overlap with sorted output, 12 calls:        {t_sorted:.2f} s ({n_sorted:,} samples)"
+    )
+    print(f"  peak memory of the worker process: {peak:.2f} GiB")
+    print(
+        f"  cache entry: {size / 2**20:.2f} MiB ({size / max(sum(a_.values()), 1):.2f} bytes/sample)"
+    )
+
+    if args.skip_brute:
+        return
+    adj0 = max(sample.adjacent, key=lambda x: len(x.points))
+    t0 = time.perf_counter()
+    bi, bj = brute_force_pairs(cur, adj0.points, adj0.origin, theta)
+    t_bf_pairs = time.perf_counter() - t0
+    fi, fj = coplanar_pairs(cur, adj0.points, adj0.origin, theta)
+    same = np.array_equal(bi, fi) and np.array_equal(bj, fj)
+    # the samples of the found pairs cost the same in both approaches: time them once
+    t0 = time.perf_counter()
+    temporal_overlap(cur, adj0.points, adj0.origin, theta, sort=False)
+    t_one_fast = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    coplanar_pairs(cur, adj0.points, adj0.origin, theta, sort=False)
+    t_one_pairs = time.perf_counter() - t0
+    t_samples = max(t_one_fast - t_one_pairs, 0.0)
+    bf_keyframe = 12 * (t_bf_pairs + t_samples)
+    print(f"brute force, one adjacent scan ({len(cur)} x {len(adj0.points)} beam pairs):")
+    print(
+        f"  all-pairs search {t_bf_pairs:.2f} s vs pencil window {t_one_pairs:.3f} s "
+        f"({t_bf_pairs / max(t_one_pairs, 1e-9):.0f}x); same pairs: {same} ({len(bi):,})"
+    )
+    print(
+        f"  per keyframe (x12, + the same sample computation): brute force {bf_keyframe:.1f} s, "
+        f"fast {t_entry:.2f} s -> {bf_keyframe / t_entry:.1f}x faster"
+    )
+
+
+if __name__ == "__main__":
+    main()
