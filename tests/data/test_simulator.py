@@ -65,6 +65,9 @@ def _check_moving_points_in_boxes(seq, skew: bool) -> int:
                 continue
             # rolling shutter: an agent is posed up to half a sweep away from the scan time
             margin = 0.1 + (b.speed[k] * seq.sensor.scan_period / 2 if skew else 0.0)
+            # a mixed return at the object's silhouette lies up to r * divergence / 2 beside it
+            r = np.linalg.norm(s.points[mine], axis=1).max()
+            margin += r * seq.beam_divergence / 2
             one = b.select(np.arange(len(b)) == k)
             assert (one.points_inside(s.points[mine], margin=margin) == 0).all()
             assert (s.semantic[mine] == b.cls[k]).all()
@@ -128,6 +131,27 @@ def test_moving_flags_follow_the_speed_thresholds(seq):
     # parked/standing, moving and hesitating (ambiguous band) objects all occur
     assert states == {MOS_STATIC, MOS_MOVING, MOS_UNKNOWN}
     assert any((s.mos == MOS_UNKNOWN).any() for s in seq)
+
+
+def _by_ray(scan, sensor):
+    """{ray id: range} using the ring and the (exact) column of each point."""
+    p = scan.points.astype(np.float64)
+    col = np.round(np.arctan2(p[:, 1], p[:, 0]) / (2 * np.pi / sensor.azimuth_steps))
+    key = (col.astype(np.int64) % sensor.azimuth_steps) * sensor.n_beams + scan.extras["ring"]
+    return dict(zip(key.tolist(), np.linalg.norm(p, axis=1).tolist(), strict=True))
+
+
+def test_beam_divergence_adds_mixed_returns_at_depth_edges():
+    base = get_sensor("nuscenes-small")
+    sharp = base.model_copy(update={"beam_divergence": 0.0})
+    a = _by_ray(simulate_sequence(sharp, 1, seed=9)[0], base)
+    b = _by_ray(simulate_sequence(base, 1, seed=9)[0], base)
+    common = a.keys() & b.keys()
+    nearer = sum(b[k] < a[k] - 0.2 for k in common)
+    farther = sum(b[k] > a[k] + 0.2 for k in common)
+    assert len(common) > 0.98 * len(a)
+    assert 10 <= nearer < 0.05 * len(common)  # edge returns pulled towards the nearer surface
+    assert farther == 0
 
 
 def test_box_velocity_is_in_the_sensor_frame(seq):

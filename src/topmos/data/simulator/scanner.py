@@ -225,12 +225,16 @@ class _Caster:
         tb = ray_box_pairs(o, dirs_w[rb], b_center[kbx], b_half[kbx], b_yaw[kbx])
         tc = ray_cylinder_pairs(o, dirs_w[rc], c_xy[kcy], c_r[kcy], c_z0[kcy], c_z1[kcy])
         n_rays = len(self.dirs_s)
-        t_obj, k_obj = nearest_hits(
-            np.concatenate([rb, rc]),
-            np.concatenate([tb, tc]),
-            np.concatenate([kbx, kcy + len(b_center)]),
-            n_rays,
-        )
+        p_ray = np.concatenate([rb, rc])
+        p_t = np.concatenate([tb, tc])
+        p_k = np.concatenate([kbx, kcy + len(b_center)])
+        if w.cfg.vegetation_porosity > 0:
+            # foliage is porous: a share of the beams passes through crowns and hedges
+            veg = lab_cls[p_k] == Cls.VEGETATION
+            rng_veg = np.random.default_rng([w.seed, 3, index])
+            gone = veg & (rng_veg.random(len(p_k)) < w.cfg.vegetation_porosity)
+            p_t = np.where(gone, np.inf, p_t)
+        t_obj, k_obj = nearest_hits(p_ray, p_t, p_k, n_rays)
         t_gnd, cls_gnd = w.ground.cast(o, dirs_w)
 
         # --- nearest of objects / ground / ego body ---
@@ -261,6 +265,19 @@ class _Caster:
         mos[from_ego] = ego_mos_state(ego_v)
         refl[from_ego] = self.ego_refl
 
+        # --- beam divergence: mixed returns at depth edges ---
+        if s.beam_divergence > 0:
+            mixed = self._mixed_pixels(
+                index, t, from_obj & ~from_ego, hit & ~from_ego, k_obj, o, R,
+                (b_center, b_half, b_yaw), (c_xy, c_r, c_z0, c_z1), lab_inst,
+            )  # fmt: skip
+            for ray_i, k_near, t_new, near in mixed:
+                t[ray_i] = t_new
+                cls[ray_i[near]] = lab_cls[k_near[near]]
+                inst[ray_i[near]] = lab_inst[k_near[near]]
+                mos[ray_i[near]] = lab_mos[k_near[near]]
+                refl[ray_i[near]] = lab_refl[k_near[near]]
+
         # --- sensor effects ---
         rng = np.random.default_rng([w.seed, 1, index])
         r = t + rng.normal(0.0, s.range_noise, n_rays)
@@ -288,6 +305,68 @@ class _Caster:
             name=name,
             extras={"ring": (idx % self.n_b).astype(np.int16)},
         )
+
+    def _mixed_pixels(
+        self,
+        index: int,
+        t: np.ndarray,
+        from_obj: np.ndarray,
+        hit: np.ndarray,
+        k_obj: np.ndarray,
+        o: np.ndarray,
+        R: np.ndarray,
+        boxes: tuple[np.ndarray, ...],
+        cyls: tuple[np.ndarray, ...],
+        lab_inst: np.ndarray,
+    ) -> list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]]:
+        """Returns whose footprint (half-angle ``beam_divergence / 2``) straddles a depth edge.
+
+        A ray whose azimuth neighbour hit a nearer object (by > 0.3 m) is re-cast at half the
+        divergence towards it against that object; if the footprint touches it, with
+        probability 1/2 the sensor reports it: the nearer range (and the object's labels) for a
+        jump of >= 1 m or a different object, otherwise a range in between (edge "ghosts" on
+        one surface). Returns (rays, nearer primitive, new range, took-nearer-labels) per
+        neighbour side; the rays of the two sides are disjoint.
+        """
+        n_c, n_b = self.n_c, self.n_b
+        half_div = self.w.sensor.beam_divergence / 2
+        b_center, b_half, b_yaw = boxes
+        c_xy, c_r, c_z0, c_z1 = cyls
+        nbox = len(b_center)
+        rng = np.random.default_rng([self.w.seed, 4, index])
+        el = self.el
+        az = self.w.sensor.azimuths_rad()
+        cols = np.arange(n_c)[:, None]
+        beams = np.arange(n_b)[None, :]
+        done = np.zeros(len(t), dtype=bool)
+        out = []
+        for shift in (1, -1):
+            nb = (((cols - shift) % n_c) * n_b + beams).ravel()  # neighbour at column c - shift
+            cand = np.flatnonzero(hit & from_obj[nb] & (t[nb] < t - 0.3) & ~done)
+            if len(cand) == 0:
+                continue
+            j = nb[cand]
+            k = k_obj[j]
+            e = el[cand % n_b]
+            a = az[cand // n_b] - shift * half_div / np.cos(e)
+            d_s = np.stack([np.cos(e) * np.cos(a), np.cos(e) * np.sin(a), np.sin(e)], 1)
+            d_w = d_s @ R.T
+            t_off = np.full(len(cand), np.inf)
+            isb = k < nbox
+            kb = k[isb]
+            t_off[isb] = ray_box_pairs(o, d_w[isb], b_center[kb], b_half[kb], b_yaw[kb])
+            kc = k[~isb] - nbox
+            t_off[~isb] = ray_cylinder_pairs(o, d_w[~isb], c_xy[kc], c_r[kc], c_z0[kc], c_z1[kc])
+            ok = np.isfinite(t_off) & (t_off < t[cand]) & (rng.random(len(cand)) < 0.5)
+            cand, k, t_off = cand[ok], k[ok], t_off[ok]
+            far_k = np.where(from_obj[cand], k_obj[cand], -1)
+            same = (far_k >= 0) & (lab_inst[np.maximum(far_k, 0)] == lab_inst[k])
+            same |= (far_k < 0) & (lab_inst[k] == 0)  # both static stuff (ground behind a pole)
+            blend = same & (t[cand] - t_off < 1.0)
+            t_new = np.where(blend, t_off + rng.random(len(cand)) * (t[cand] - t_off), t_off)
+            done[cand] = True
+            out.append((cand, k, t_new, ~blend))
+        return out
 
     def _parts(self, state) -> tuple[np.ndarray, ...]:
         """World x, y, z0, z1, yaw (P,) of every agent part for one agent state."""

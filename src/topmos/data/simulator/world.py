@@ -42,6 +42,8 @@ class WorldConfig(Config):
     building_gap_probability: float = 0.35
     poles_per_100m: float = 6.0
     trees_per_100m: float = 8.0
+    #: share of beams that pass through tree crowns and hedges
+    vegetation_porosity: float = 0.3
     # --- agents (per 100 m) ---
     parked_vehicles_per_100m: float = 9.0
     truck_fraction: float = 0.15
@@ -76,6 +78,7 @@ class WorldConfig(Config):
             "crossing_fraction",
             "ego_stop_probability",
             "truck_fraction",
+            "vegetation_porosity",
         ):
             if getattr(self, name) > 1:
                 raise ValueError(f"{name} is a probability, got {getattr(self, name)}")
