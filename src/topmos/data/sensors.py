@@ -179,8 +179,9 @@ _PRESETS: dict[str, dict] = {
         keyframe_every=1,
         intensity_scale=1.0,
         point_fields=("x", "y", "z", "remission"),
-        # VW Passat body: its returns fall inside the 2.5 m body shadow (min_range)
-        ego_body=(1.2, 4.8, 1.8, 1.45),
+        # the roof around the mount: its returns fall inside the 2.5 m body shadow (min_range),
+        # so KITTI-like scans have no ego points
+        ego_body=(0.76, 2.2, 1.6, 1.45),
     ),
 }
 _PRESETS["nuscenes-small"] = dict(_PRESETS["nuscenes"], name="nuscenes-small", azimuth_steps=272)
