@@ -252,3 +252,17 @@ def test_simulator_round_trip_through_the_devkit(tmp_path):
     assert compared > 500 and ego_moving > 100
     assert agree / total > 0.99
     assert hesitating > 0, "no hesitating agent compared: pick other seeds"
+
+
+def test_boxes_match_the_devkits_get_sample_data(nus):
+    _, _, _, ds = nus
+    seq = ds.sequence("scene-0061")
+    for k in range(len(seq)):
+        scan = seq[k]
+        _, boxes, _ = ds.nusc.get_sample_data(seq.sd_tokens[k])
+        assert len(boxes) == len(scan.boxes)
+        for b, box in enumerate(boxes):
+            np.testing.assert_allclose(scan.boxes.center[b], box.center, atol=1e-9)
+            np.testing.assert_allclose(scan.boxes.size[b], box.wlh[[1, 0, 2]], atol=1e-12)
+            rm = box.rotation_matrix
+            assert abs(np.cos(scan.boxes.yaw[b] - np.arctan2(rm[1, 0], rm[0, 0])) - 1) < 1e-12

@@ -4,8 +4,9 @@
 * Points: x, y, z in the LIDAR_TOP sensor frame (``.pcd.bin``, 5 float32 per point); intensity
   0..255; ``extras["ring"]``.
 * Pose (sensor -> global) = ``ego_pose @ calibrated_sensor`` of each keyframe's sample_data.
-* Boxes: the keyframe's annotations transformed to the LiDAR frame by the devkit
-  (``get_sample_data``), velocity from ``box_velocity`` rotated into that frame.
+* Boxes: the keyframe's annotations transformed to the LiDAR frame (the same boxes the devkit's
+  ``get_sample_data`` returns, vectorized: tested against it), velocity from ``box_velocity``
+  rotated into that frame.
 * MOS labels, instance ids and the ego mask: :mod:`topmos.data.readers.nuscenes_labels` (the
   paper's refinement), from the label cache written by ``topmos labels nuscenes`` when present,
   computed on the fly otherwise.
@@ -95,6 +96,21 @@ def read_pcd_bin(path: Path) -> np.ndarray:
     return np.fromfile(path, dtype="<f4").reshape(-1, 5)
 
 
+def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
+    """(M, 4) [w, x, y, z] quaternions -> (M, 3, 3) rotation matrices (normalised first)."""
+    q = np.asarray(q, np.float64)
+    q = q / np.linalg.norm(q, axis=1, keepdims=True)
+    w, x, y, z = q.T
+    return np.stack(
+        [
+            np.stack([1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)], -1),
+            np.stack([2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)], -1),
+            np.stack([2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)], -1),
+        ],
+        -2,
+    )
+
+
 def _pose(nusc: Any, sd: dict) -> np.ndarray:
     from nuscenes.utils.geometry_utils import transform_matrix
     from pyquaternion import Quaternion
@@ -176,29 +192,36 @@ class NuScenesSequence(Sequence):
     def load(self, index: int) -> Scan:
         tok = self.sd_tokens[index]
         cloud, seg, path = self._points(index)
-        _, boxes_dk, _ = self.nusc.get_sample_data(tok)
         labels = (self._cached_labels or {}).get(tok)
         if labels is None or len(labels.mos) != len(cloud):
-            labels = keyframe_labels(self.nusc, tok, cloud[:, :3], seg, self.instance_ids, boxes_dk)
+            labels = keyframe_labels(self.nusc, tok, cloud[:, :3], seg, self.instance_ids)
         state = dict(zip(labels.ann_tokens, labels.ann_state.tolist(), strict=True))
         pose = self._poses[index]
+        # the keyframe's annotations (what the devkit's get_sample_data returns, same order),
+        # moved from the global frame to the LiDAR frame in one vectorized step
+        anns = [
+            self.nusc.get("sample_annotation", t)
+            for t in self.nusc.get("sample", self.sample_tokens[index])["anns"]
+        ]
+        m = len(anns)
         R_inv = pose[:3, :3].T
-        m = len(boxes_dk)
-        center, size, yaw = np.zeros((m, 3)), np.zeros((m, 3)), np.zeros(m)
+        if m:
+            trans = np.array([a["translation"] for a in anns], np.float64)
+            wlh = np.array([a["size"] for a in anns], np.float64)
+            R_box = R_inv @ quaternions_to_matrices(np.array([a["rotation"] for a in anns]))
+            center = (trans - pose[:3, 3]) @ pose[:3, :3]
+            size = wlh[:, [1, 0, 2]]  # [w, l, h] -> (length, width, height)
+            yaw = np.arctan2(R_box[:, 1, 0], R_box[:, 0, 0])
+        else:
+            center, size, yaw = np.zeros((0, 3)), np.zeros((0, 3)), np.zeros(0)
         vel = np.zeros((m, 3))
         cls, inst, moving = np.zeros(m, np.int16), np.zeros(m, np.int32), np.zeros(m, np.int8)
-        for b, box in enumerate(boxes_dk):
-            ann = self.nusc.get("sample_annotation", box.token)
+        for b, ann in enumerate(anns):
             attrs = [self.nusc.get("attribute", t)["name"] for t in ann["attribute_tokens"]]
-            center[b] = box.center
-            w, length, h = box.wlh
-            size[b] = (length, w, h)
-            rm = box.rotation_matrix
-            yaw[b] = np.arctan2(rm[1, 0], rm[0, 0])
-            vel[b] = R_inv @ self.nusc.box_velocity(box.token)
-            cls[b] = int(category_to_cls(box.name, attrs))
+            vel[b] = R_inv @ self.nusc.box_velocity(ann["token"])
+            cls[b] = int(category_to_cls(ann["category_name"], attrs))
             inst[b] = self.instance_ids.get(ann["instance_token"], 0)
-            moving[b] = state.get(box.token, -1)
+            moving[b] = state.get(ann["token"], -1)
         extras = {"ring": cloud[:, 4].copy()}
         semantic = None
         if seg is not None:
