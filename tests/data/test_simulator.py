@@ -13,7 +13,8 @@ from topmos.data.classes import (
     mos_state_from_speed,
 )
 from topmos.data.sensors import get_sensor
-from topmos.data.simulator import WorldConfig, simulate_keyframes, simulate_sequence
+from topmos.data.simulator import WorldConfig, build_world, simulate_keyframes, simulate_sequence
+from topmos.data.simulator.agents import integrate, stop_and_go
 from topmos.viz.bev import plot_scan_bev
 
 
@@ -283,3 +284,30 @@ def test_cli_simulate_writes_kitti_and_preview_and_refuses_non_empty(tmp_path):
     assert runner.invoke(app, [*args, "--force"]).exit_code == 0
     bad = runner.invoke(app, ["simulate", "--preset", "lidar", str(tmp_path / "x")])
     assert bad.exit_code != 0 and "nuscenes-small" in bad.output
+
+
+def test_right_turn_is_a_quarter_circle_of_the_given_radius():
+    t = np.arange(0, 10.0, 0.001)
+    v = np.full(len(t), 5.0)
+    radius = 7.0
+    x, y, yaw = integrate(t, 0.0, 0.0, 0.0, v, [(10.0, np.pi / 2 * radius, -np.pi / 2)])
+    s_end = 10.0 + np.pi / 2 * radius  # arc length at the end of the turn
+    i = int(round(s_end / 5.0 / 0.001))
+    assert x[i] == pytest.approx(10.0 + radius, abs=0.02)
+    assert y[i] == pytest.approx(-radius, abs=0.02)
+    assert yaw[-1] == pytest.approx(-np.pi / 2)
+    # stop and go: full stop in the middle, back to cruise speed
+    f = stop_and_go(t, 2.0, 1.0, 3.0, 2.0)
+    assert f[0] == 1.0 and f[int(4.5 / 0.001)] == 0.0 and f[-1] == 1.0
+
+
+def test_world_has_every_kind_of_motion():
+    turning = stop_go = hesitating = still = 0
+    for seed in range(3):
+        w = build_world(get_sensor("nuscenes-small"), 200, seed, WorldConfig())  # 10 s
+        sp, yaw = w.agents.SPEED, w.agents.YAW
+        turning += int((np.ptp(yaw, axis=1) > 1.0).sum())
+        stop_go += int(((sp.max(1) > 2.0) & (sp.min(1) < 0.3)).sum())
+        hesitating += int(((sp.min(1) > 0.375) & (sp.max(1) < 1.0) & (sp.max(1) > 0)).sum())
+        still += int((sp.max(1) == 0).sum())
+    assert turning >= 2 and stop_go >= 3 and hesitating >= 5 and still >= 30
