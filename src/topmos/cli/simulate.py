@@ -27,7 +27,7 @@ class DatasetStats:
 
     def __init__(self) -> None:
         self.n_pts: list[int] = []
-        self.n_mov = self.n_unk = self.n_ego = 0
+        self.n_mov = self.n_unk = self.n_ego = self.n_mov_obj = 0
         self.objects: Counter[str] = Counter()
         self.moving_objects: Counter[str] = Counter()
 
@@ -41,6 +41,8 @@ class DatasetStats:
                 self.n_unk += int((scan.mos == MOS_UNKNOWN).sum())
             if scan.ego_mask is not None:
                 self.n_ego += int(scan.ego_mask.sum())
+                if scan.mos is not None:
+                    self.n_mov_obj += int(((scan.mos == MOS_MOVING) & ~scan.ego_mask).sum())
             if scan.boxes is not None:
                 b = scan.boxes
                 for inst, cls, mv in zip(b.instance, b.cls, b.moving, strict=True):
@@ -60,6 +62,7 @@ class DatasetStats:
             "points_min": int(min(self.n_pts, default=0)),
             "points_max": int(max(self.n_pts, default=0)),
             "moving_pct": 100.0 * self.n_mov / total,
+            "moving_obj_pct": 100.0 * self.n_mov_obj / total,
             "unknown_pct": 100.0 * self.n_unk / total,
             "ego_pct": 100.0 * self.n_ego / total,
             "objects": dict(self.objects),
@@ -77,6 +80,7 @@ def _print_summary(console: Console, stats: dict, out: Path, fmt: str, preset: s
         f"{stats['points_per_scan']:.0f} ({stats['points_min']}..{stats['points_max']})",
     )
     table.add_row("moving points", f"{stats['moving_pct']:.2f} %")
+    table.add_row("  of them on objects (not ego)", f"{stats['moving_obj_pct']:.2f} %")
     table.add_row("unknown (ambiguous speed) points", f"{stats['unknown_pct']:.2f} %")
     table.add_row("ego points", f"{stats['ego_pct']:.2f} %")
     for name, n in sorted(stats["objects"].items()):
