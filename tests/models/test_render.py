@@ -42,9 +42,9 @@ def test_traversal_matches_marching_reference():
         ref = [(c[2] * ny + c[1]) * nx + c[0] for c in cells]
         assert got.tolist() == ref
         np.testing.assert_allclose(seg.length[i][m].numpy(), lengths, atol=3e-3)
-        # exit distances increase and the last is the grid exit
-        ex = seg.exit[i][m].numpy()
-        assert np.all(np.diff(ex) > 0) and ex[-1] == pytest.approx(seg.t_exit[i].item())
+        # the segments tile the ray from the grid entry to the grid exit
+        total = seg.t_entry[i] + seg.length[i].sum()
+        assert total.item() == pytest.approx(seg.t_exit[i].item(), abs=1e-9)
 
 
 def test_single_occupied_cell_expected_depth():

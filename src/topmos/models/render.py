@@ -6,7 +6,7 @@ boundary). For the k-th cell on the ray, with segment length ``delta_k`` and exi
 (both in cells), and density ``sigma`` per cell length::
 
     tau_k = sum_{j<=k} sigma_j delta_j,   T_k = exp(-tau_k),   p_k = T_{k-1} - T_k   (T_{-1} = 1)
-    depth = sum_k p_k d_k + T_last d_exit
+    depth = sum_k p_k d_k + T_last d_exit  =  d_entry + sum_k T_{k-1} delta_k
 
 i.e. the ray terminates at the exit face of the cell it stops in, and the mass that escapes the
 grid is put at the grid exit ``d_exit`` (as in the authors' CUDA kernel). The target depth is the
@@ -33,16 +33,16 @@ from topmos.geometry.grid import BoxGrid
 class RaySegments:
     """The cells a batch of R rays crosses, padded to L segments per ray.
 
-    cell: (R, L) int64 flat index into a ``(Z, Y, X)`` array (0 on padding);
-    length: (R, L) segment length in cells (0 on padding);
-    exit: (R, L) distance from the origin at which the ray leaves the cell, in cells (0 on padding);
-    t_exit: (R,) distance at which the ray leaves the grid, in cells;
+    cell: (R, L) int64 flat index into a ``(Z, Y, X)`` array (padding: a valid index, length 0);
+    length: (R, L) segment length in cells, in order along the ray (0 on padding);
+    t_entry, t_exit: (R,) distances from the origin at which the ray enters / leaves the grid,
+    in cells (segment k's exit distance is ``t_entry + cumsum(length)[k]``);
     valid: (R,) bool, the ray enters the grid before reaching its return.
     """
 
     cell: torch.Tensor
     length: torch.Tensor
-    exit: torch.Tensor
+    t_entry: torch.Tensor
     t_exit: torch.Tensor
     valid: torch.Tensor
 
@@ -50,7 +50,7 @@ class RaySegments:
         return RaySegments(
             self.cell[start:stop],
             self.length[start:stop],
-            self.exit[start:stop],
+            self.t_entry[start:stop],
             self.t_exit[start:stop],
             self.valid[start:stop],
         )
@@ -62,7 +62,8 @@ def traverse(origin: torch.Tensor, end: torch.Tensor, grid: BoxGrid) -> RaySegme
 
     origin, end: (R, 3) in metres, the grid's frame. Rays whose direction is undefined
     (``end == origin``), that miss the grid, or that reach their return before entering the
-    grid, are invalid. Geometry runs in float64 on the inputs' device.
+    grid, are invalid (all their segments have length 0). The per-ray set-up runs in float64; the
+    (R, L) arrays in float64 for float64 inputs and float32 otherwise (cells are <= ~1e3 long).
     """
     if origin.shape != end.shape or origin.ndim != 2 or origin.shape[1] != 3:
         raise ValueError(
@@ -70,6 +71,7 @@ def traverse(origin: torch.Tensor, end: torch.Tensor, grid: BoxGrid) -> RaySegme
         )
     dev = origin.device
     f64 = torch.float64
+    work = f64 if origin.dtype == f64 else torch.float32
     lower = torch.tensor(grid.lower, dtype=f64, device=dev)
     n = torch.tensor(grid.shape_xyz, dtype=f64, device=dev)
     o = (origin.to(f64) - lower) / grid.cell  # voxel units, box = [0, n)
@@ -94,60 +96,58 @@ def traverse(origin: torch.Tensor, end: torch.Tensor, grid: BoxGrid) -> RaySegme
     t_in = torch.where(valid, t_in, torch.zeros_like(t_in))
     t_out = torch.where(valid, t_out, torch.zeros_like(t_out))
 
-    # face crossings strictly inside (t_in, t_out), per axis: integer planes between the entry
-    # and exit coordinates
+    # face crossings: along axis a the planes between the entry and exit coordinates are met at
+    # t_first + j / |v_a|; planes past the exit give t > t_out and are clamped to it below, which
+    # turns them into zero-length padding segments (no masks needed)
     x_in = o + t_in[:, None] * v
     x_out = o + t_out[:, None] * v
-    lo_c = torch.minimum(x_in, x_out)
-    hi_c = torch.maximum(x_in, x_out)
-    k_lo = torch.floor(lo_c) + 1
-    k_hi = torch.ceil(hi_c) - 1
-    count = torch.where(moving & valid[:, None], (k_hi - k_lo + 1).clamp_min(0), 0).long()
-    parts = [t_in[:, None]]
+    k_first = torch.where(v > 0, torch.floor(x_in) + 1, torch.ceil(x_in) - 1)
+    count = torch.where(
+        moving & valid[:, None],
+        (torch.ceil(torch.maximum(x_in, x_out)) - torch.floor(torch.minimum(x_in, x_out)) - 1),
+        0,
+    ).clamp_min(0)
+    t_first = torch.where(moving, (k_first - o) / safe_v, inf)
+    dt = torch.where(moving, 1.0 / safe_v.abs(), 0.0)
+    parts = [t_in[:, None].to(work)]
     for a in range(3):
-        m = int(count[:, a].max().item()) if len(count) else 0
-        if m == 0:
-            continue
-        j = torch.arange(m, device=dev, dtype=f64)[None, :]
-        # walk planes in the direction of travel so crossings come out increasing
-        k = torch.where(v[:, a : a + 1] > 0, k_lo[:, a : a + 1] + j, k_hi[:, a : a + 1] - j)
-        t = (k - o[:, a : a + 1]) / safe_v[:, a : a + 1]
-        t = torch.where(j < count[:, a : a + 1], t.clamp(t_in[:, None], t_out[:, None]), inf)
-        parts.append(t)
-    parts.append(torch.where(valid, t_out, inf)[:, None])
+        # one spare plane per axis: a count rounded down would merge two cells into a segment
+        m = int(count[:, a].max().item()) + 1 if len(count) else 0
+        if m:
+            j = torch.arange(m, device=dev, dtype=work)
+            parts.append(
+                torch.addcmul(t_first[:, a : a + 1].to(work), j, dt[:, a : a + 1].to(work))
+            )
+    parts.append(t_out[:, None].to(work))
     bounds = torch.sort(torch.cat(parts, dim=1), dim=1).values  # (R, L + 1)
-    b0, b1 = bounds[:, :-1], bounds[:, 1:]
-    mask = torch.isfinite(b1) & valid[:, None]
-    b0 = torch.where(mask, b0, torch.zeros_like(b0))
-    b1 = torch.where(mask, b1, torch.zeros_like(b1))
-    mid = 0.5 * (b0 + b1)
-    pos = o[:, None, :] + mid[..., None] * v[:, None, :]
-    ijk = torch.floor(pos).clamp(torch.zeros_like(n), n - 1).long()
+    bounds = torch.minimum(bounds, t_out[:, None].to(work))
+    length = bounds[:, 1:] - bounds[:, :-1]
+    mid = (bounds[:, 1:] + bounds[:, :-1]).mul_(0.5)
     nx, ny, _ = grid.shape_xyz
-    cell = (ijk[..., 2] * ny + ijk[..., 1]) * nx + ijk[..., 0]
-    cell = torch.where(mask, cell, torch.zeros_like(cell))
+    cell = None
+    for a, stride in ((2, nx * ny), (1, nx), (0, 1)):
+        idx = torch.addcmul(o[:, a : a + 1].to(work), mid, v[:, a : a + 1].to(work)).floor_()
+        idx = idx.clamp_(0, grid.shape_xyz[a] - 1).long()
+        cell = idx.mul_(stride) if cell is None else cell.add_(idx.mul_(stride))
     return RaySegments(
-        cell=cell,
-        length=(b1 - b0).clamp_min(0.0),
-        exit=b1,
-        t_exit=t_out,
-        valid=valid,
+        cell=cell, length=length.clamp_min_(0.0), t_entry=t_in, t_exit=t_out, valid=valid
     )
 
 
 def _depth_from_segments(
-    sigma_flat: torch.Tensor,
-    cell: torch.Tensor,
-    length: torch.Tensor,
-    exit_: torch.Tensor,
-    t_exit: torch.Tensor,
+    sigma_flat: torch.Tensor, cell: torch.Tensor, length: torch.Tensor, t_entry: torch.Tensor
 ) -> torch.Tensor:
-    """(R,) expected depth in cells; ``cell`` already offset into ``sigma_flat``."""
+    """(R,) expected depth in cells; ``cell`` already offset into ``sigma_flat``.
+
+    Uses the telescoped form of ``sum_k p_k d_k + T_last d_exit``: with ``d_k = t_entry +
+    sum_{j<=k} delta_j`` it equals ``t_entry + sum_k T_{k-1} delta_k`` (transmittance at the start
+    of each segment times its length), which needs no exit distances and no concatenation.
+    """
     dt = sigma_flat.dtype
-    tau = torch.cumsum(sigma_flat[cell] * length.to(dt), dim=1)
-    trans = torch.exp(-tau)  # T_k; constant over padding (zero length)
-    prev = torch.cat([torch.ones_like(trans[:, :1]), trans[:, :-1]], dim=1)
-    return ((prev - trans) * exit_.to(dt)).sum(1) + trans[:, -1] * t_exit.to(dt)
+    length = length.to(dt)
+    od = sigma_flat[cell] * length  # optical depth of each segment
+    tau_before = torch.cumsum(od, dim=1) - od
+    return t_entry.to(dt) + (torch.exp(-tau_before) * length).sum(1)
 
 
 @dataclass
@@ -173,7 +173,8 @@ def render_depth(
     sigma: (V, Z, Y, X) non-negative densities per cell length (V volumes, e.g. batch x future
     steps flattened); origin, end: (R, 3) ray origins and returns in metres; volume: (R,) int64
     which volume each ray goes through (all 0 if None). ``chunk_rays`` renders that many rays at a
-    time under activation checkpointing (memory: one chunk's segments instead of all rays').
+    time under activation checkpointing (memory: one chunk's segments instead of all rays', at the
+    price of recomputation and one density-sized gradient buffer per chunk).
     """
     if sigma.ndim != 4 or tuple(sigma.shape[1:]) != grid.shape_zyx:
         raise ValueError(
@@ -199,12 +200,11 @@ def render_depth(
                 sigma_flat,
                 c.cell,
                 c.length,
-                c.exit,
-                c.t_exit,
+                c.t_entry,
                 use_reentrant=False,
             )
         else:
-            d = _depth_from_segments(sigma_flat, c.cell, c.length, c.exit, c.t_exit)
+            d = _depth_from_segments(sigma_flat, c.cell, c.length, c.t_entry)
         outs.append(d)
     depth_cells = torch.cat(outs) if outs else sigma_flat.new_zeros(0)
     true_range = (end.to(torch.float64) - origin.to(torch.float64)).norm(dim=1).to(sigma.device)

@@ -54,7 +54,9 @@ class Occ4DConfig(PretextConfig):
     rays_per_sweep: int = Field(1000, ge=1)
     head_channels: int | None = Field(None, ge=1)  # width of the 3x3 stack (None: T * Z, as TOP)
     head_layers: int = Field(5, ge=1)
-    chunk_rays: int | None = Field(8192, ge=1)  # render this many rays at a time (checkpointed)
+    # render this many rays at a time under checkpointing (saves the (rays x cells) activations,
+    # costs one density-sized gradient buffer per chunk); None: all rays at once
+    chunk_rays: int | None = Field(None, ge=1)
 
     @field_validator("area")
     @classmethod
