@@ -59,7 +59,7 @@ class SensorConfig(Config):
     time_skew_sectors: int = 8
     #: ego body box seen by the sensor, vehicle frame: (centre x, length, width, top height);
     #: its bottom is 0.3 m above ground
-    ego_body: tuple[float, float, float, float] = (1.04, 1.9, 1.45, 1.50)
+    ego_body: tuple[float, float, float, float] = (1.04, 1.9, 1.1, 1.50)
 
     @field_validator("elevations_deg")
     @classmethod
@@ -159,9 +159,10 @@ _PRESETS: dict[str, dict] = {
         keyframe_every=10,
         intensity_scale=255.0,
         point_fields=("x", "y", "z", "intensity", "ring"),
-        # the roof around the mount, 0.34 m below the lidar: most roof returns fall inside
-        # min_range, leaving a few hundred ego points per sweep at the roof edges
-        ego_body=(1.04, 1.9, 1.45, 1.50),
+        # the roof around the mount, 0.34 m below the lidar and narrow enough that the lowest
+        # beams still reach the ground sideways: most roof returns fall inside min_range,
+        # leaving a few hundred ego points per sweep at the roof edges
+        ego_body=(1.04, 1.9, 1.1, 1.50),
     ),
     "kitti": dict(
         name="kitti",
@@ -181,7 +182,7 @@ _PRESETS: dict[str, dict] = {
         point_fields=("x", "y", "z", "remission"),
         # the roof around the mount: its returns fall inside the 2.5 m body shadow (min_range),
         # so KITTI-like scans have no ego points
-        ego_body=(0.76, 2.2, 1.6, 1.45),
+        ego_body=(0.76, 2.0, 1.1, 1.45),
     ),
 }
 _PRESETS["nuscenes-small"] = dict(_PRESETS["nuscenes"], name="nuscenes-small", azimuth_steps=272)
