@@ -56,7 +56,10 @@ def make_sequence(
     keyframe_every: int = 10,
     seed: int = 0,
     name: str = "synthetic",
+    shutter: float = 0.0,
 ) -> InMemorySequence:
+    """shutter: sweep duration (s); > 0 displaces each object point along the object's velocity by
+    a uniform time in [-shutter/2, shutter/2] (a rolling shutter), boxes stay at the scan time."""
     rng = np.random.default_rng(seed)
     scans = []
     ring = np.stack(
@@ -91,6 +94,9 @@ def make_sequence(
             yaw = float(np.arctan2(v[1], v[0])) if speed > 0 else 0.3
             center = np.array([xy[0] + v[0] * t, xy[1] + v[1] * t, size[2] / 2])
             p = _box_surface(size) @ _rz(yaw).T + center
+            if shutter > 0:
+                u = rng.uniform(-shutter / 2, shutter / 2, (len(p), 1))
+                p = p + u * np.array([v[0], v[1], 0.0])
             pts.append(p)
             sem.append(np.full(len(p), c))
             inst.append(np.full(len(p), k + 1))

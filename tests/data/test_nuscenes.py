@@ -266,3 +266,23 @@ def test_boxes_match_the_devkits_get_sample_data(nus):
             np.testing.assert_allclose(scan.boxes.size[b], box.wlh[[1, 0, 2]], atol=1e-12)
             rm = box.rotation_matrix
             assert abs(np.cos(scan.boxes.yaw[b] - np.arctan2(rm[1, 0], rm[0, 0])) - 1) < 1e-12
+
+
+def test_rolling_shutter_smear_is_caught_by_the_swept_box(tmp_path):
+    # the 6 m/s car's returns are spread +-0.15 m along its path (beyond the 0.1 m box margin)
+    seq = make_sequence(n_scans=21, shutter=0.05, seed=7)
+    write_nuscenes([seq], tmp_path)
+    ds = NuScenesDataset(tmp_path)
+    rs = ds.sequence("scene-0061")
+    for k in range(len(rs)):
+        a, b = rs[k], seq[10 * k]
+        car = b.instance == 1
+        box = b.boxes.select(b.boxes.instance == 1)
+        assert (box.points_inside(b.points[car], margin=0.1) < 0).any()  # outside the tight box
+        assert np.array_equal(a.mos, b.mos)
+        # without the sweep those returns are unknown
+        cloud, seg, _ = rs._points(k)
+        lab = nl.keyframe_labels(
+            ds.nusc, rs.sd_tokens[k], cloud[:, :3], seg, rs.instance_ids, shutter_window=None
+        )
+        assert (lab.mos[car] == MOS_UNKNOWN).any() and (lab.mos[car] != MOS_UNKNOWN).any()

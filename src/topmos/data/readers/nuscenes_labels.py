@@ -16,7 +16,7 @@ state only if its lidarseg class is the box's category (the box is enlarged by
 :data:`BOX_MARGIN` on each side for this test, as range noise scatters an object's returns a few
 cm outside its tight box; a moving box is also swept along its velocity over
 :data:`SHUTTER_WINDOW`, as its returns are spread along its path during the 50 ms sweep: first the
-annotated boxes claim points, then the swept ones); object-class points outside a matching
+annotated boxes claim points, then the enlarged ones, then the swept ones); object-class points outside a matching
 box and ``noise`` points are unknown; static lidarseg classes (flat.*, static.*,
 static_object.bicycle_rack) are static; ``vehicle.ego`` (31) points are moving when the ego speed
 (central difference of the neighbouring LiDAR sample_data ego poses) is > 1.0 m/s, static when
@@ -50,7 +50,7 @@ from topmos.data.classes import (
 )
 
 #: bump when the rule changes: caches written by another rule are recomputed
-LABEL_RULE = "top-appendix-v2"
+LABEL_RULE = "top-appendix-v3"
 
 MOVING_ATTRIBUTES = frozenset({"vehicle.moving", "pedestrian.moving"})
 STATIC_ATTRIBUTES = frozenset(
@@ -214,14 +214,16 @@ def keyframe_labels(
         assigned[inside] = True
 
     use_margin = lidarseg is not None and box_margin > 0
-    # pass 1: the annotated boxes (slightly enlarged when the lidarseg class check is available)
+    # pass 1: the annotated boxes as they are (the devkit's rule)
     for b, box in enumerate(boxes):
-        test = box
-        if use_margin:
+        assign(b, points_in_box(box, pts_t))
+    # pass 2 (lidarseg only): the boxes slightly enlarged, for returns pushed out by range noise
+    if use_margin:
+        for b, box in enumerate(boxes):
             test = box.copy()
             test.wlh = np.asarray(box.wlh, np.float64) + 2.0 * box_margin
-        assign(b, points_in_box(test, pts_t))
-    # pass 2 (lidarseg only): a moving object's returns are spread along its path over the sweep
+            assign(b, points_in_box(test, pts_t))
+    # pass 3 (lidarseg only): a moving object's returns are spread along its path over the sweep
     # (rolling shutter), so also test the box shifted along its velocity over shutter_window,
     # in steps no longer than 2 * box_margin so that the enlarged copies overlap
     if use_margin and shutter_window is not None:
