@@ -59,7 +59,8 @@ def main() -> None:
     print(
         f"ray casting            {best / args.scans * 1e3:.1f} ms per sweep (best of {args.repeats})"
     )
-    print(f"scans/s (one core)     {args.scans / best:.1f}   target >= 10 for the nuscenes preset")
+    target = "   (target >= 10)" if sensor.name == "nuscenes" else ""
+    print(f"scans/s (one core)     {args.scans / best:.1f}{target}")
 
 
 if __name__ == "__main__":
