@@ -66,7 +66,7 @@ def reference_overlap(
                 if s_q is None:
                     continue
                 q = s_q * d_i
-                S, T = np.sin(alpha[j] / 2), np.tan(theta / 2)
+                S, T = np.sin(np.arctan2(np.sqrt(m2), c[j]) / 2), np.tan(theta / 2)
                 b = (s_q * (S + T) - np.linalg.norm(q - a) * T) / (S + 2 * T)
                 s1, s2 = r_i, s_proj[j]
                 for s in (s1, s2, (s1 + s2) / 2, (s1 + s_q) / 2, (s2 + s_q) / 2):

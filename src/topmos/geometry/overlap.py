@@ -15,7 +15,8 @@ origin is ``a`` (both scans' points already transformed into this frame).
   is ``s_q = ((a x d_j) . m) / |m|^2``.
 * Scenario 1: one sample at ``s = s_q``.
 * Scenario 2: ``|b_i| = (s_q (S + T) - |q - a| T) / (S + 2 T)`` (appendix A) with
-  ``S = sin(alpha/2)``, ``T = tan(theta/2)``, ``q = s_q d_i``. Candidate samples:
+  ``S = sin(alpha/2)``, ``T = tan(theta/2)``, ``q = s_q d_i``; here ``alpha`` is evaluated as
+  ``atan2(|m|, d_i . d_j)`` (the same angle; ``arccos`` loses all precision below ~1e-7 rad). Candidate samples:
   ``s1 = r_i`` (the hit point), ``s2 = p_j . d_i`` (projection of the adjacent hit),
   ``s3 = (s1+s2)/2``, ``s4 = (s1+s_q)/2``, ``s5 = (s2+s_q)/2``; those in ``[|b_i|, s_q]`` are kept.
 * Each sample's distance along the adjacent beam is ``u = (s d_i - a) . d_j``. It is kept only if
@@ -356,7 +357,7 @@ def _scenario2_samples(
         ok = m2 > DEGENERATE_M2
         i2, j2, c2, di, dj, s1, s2, m, m2 = (x[ok] for x in (i2, j2, c2, di, dj, s1, s2, m, m2))
         s_q = np.einsum("kc,kc->k", np.cross(a, dj), m) / m2
-        alpha = np.arccos(np.clip(c2, -1.0, 1.0))
+        alpha = np.arctan2(np.sqrt(m2), c2)  # = arccos(c), but accurate when tiny
         S, T = np.sin(alpha / 2.0), np.tan(theta / 2.0)
         dist_qa = np.linalg.norm(s_q[:, None] * di - a, axis=1)
         b_i = (s_q * (S + T) - dist_qa * T) / (S + 2.0 * T)
@@ -392,22 +393,22 @@ def _moving_samples(
     e1, e2 = _baseline_basis(a_hat)
     sin_half = np.sin(theta / 2.0)
 
-    # Current beams: reference-plane normal n_i and its pencil angle.
-    n = np.cross(b.d_i, a)
-    n_norm = np.linalg.norm(n, axis=1)
-    has_plane = np.flatnonzero(n_norm > PARALLEL_EPS * a_norm)
+    # Directions in the orthonormal basis (a_hat, e1, e2): d = al a_hat + u e1 + v e2. Then
+    # d x a = |a| (v e1 - u e2), so n_i = (v_i, -u_i) / rho_i in (e1, e2), rho = |d x a_hat|,
+    # and n_i . d_j = (v_i x_j - u_i y_j) / rho_i with (x_j, y_j) = (u_j, v_j).
+    al_i, u_i, v_i = b.d_i @ a_hat, b.d_i @ e1, b.d_i @ e2
+    rho_i = np.hypot(u_i, v_i)
+    has_plane = np.flatnonzero(rho_i > PARALLEL_EPS)  # |d_i x a| > PARALLEL_EPS |a|
     if len(has_plane) == 0:
         return []
-    n = n[has_plane] / n_norm[has_plane, None]
-    psi_i = np.mod(np.arctan2(n @ e2, n @ e1), np.pi)
+    psi_i = np.mod(np.arctan2(-u_i[has_plane], v_i[has_plane]), np.pi)  # pencil angle of n_i
     order = np.argsort(psi_i)
     cur_sorted = has_plane[order]  # index into b's current arrays, in pencil order
-    n_sorted = n[order]
     N = len(order)
     psi_ext = np.concatenate([psi_i[order] - np.pi, psi_i[order], psi_i[order] + np.pi])
 
     # Adjacent beams: pencil angle of their plane and the (conservative) window half-width.
-    x_j, y_j = b.d_j @ e1, b.d_j @ e2
+    al_j, x_j, y_j = b.d_j @ a_hat, b.d_j @ e1, b.d_j @ e2
     rho_j = np.hypot(x_j, y_j)
     psi_j = np.mod(np.arctan2(y_j, x_j) - np.pi / 2.0, np.pi)
     with np.errstate(divide="ignore"):
@@ -422,55 +423,64 @@ def _moving_samples(
     # Per-beam quantities as contiguous 1-D arrays (fast takes); current ones in pencil order,
     # tiled three times to match psi_ext.
     cur_ext = np.tile(cur_sorted, 3)
-    nx, ny, nz = (np.tile(n_sorted[:, k], 3) for k in range(3))
-    dix, diy, diz = (np.tile(b.d_i[cur_sorted, k], 3) for k in range(3))
-    ai_ext = np.tile(b.d_i[cur_sorted] @ a, 3)
-    djx, djy, djz = (np.ascontiguousarray(b.d_j[:, k]) for k in range(3))
-    A_j = b.d_j @ a
+    ue, ve, ale = (np.tile(x[cur_sorted], 3) for x in (u_i, v_i, al_i))
+    tol_e = np.tile(sin_half * rho_i[cur_sorted], 3)  # |n_i . d_j| <= sin(theta/2), times rho_i
     cos_t = np.cos(theta)
+    rmax = labeller.rmax
+    w_cut = -np.log(labeller.wmin) + 1e-9  # w >= wmin <=> u - r_j <= -ln(wmin), with slack
 
     parts: list[_Part] = []
     for j0, j1 in _chunks(counts, chunk_size):
         owner, pos = _expand(lo[j0:j1], counts[j0:j1])
         jj = owner + j0
-        gx, gy, gz = djx.take(jj), djy.take(jj), djz.take(jj)
-        dot = nx.take(pos) * gx + ny.take(pos) * gy + nz.take(pos) * gz
-        coplanar = np.abs(dot) <= sin_half  # the exact test, applied to every candidate
+        gx, gy = x_j.take(jj), y_j.take(jj)
+        ui, vi = ue.take(pos), ve.take(pos)
+        coplanar = np.abs(vi * gx - ui * gy) <= tol_e.take(pos)  # the exact test, every candidate
         if pairs_only:
             k = np.flatnonzero(coplanar)
             parts.append((b.idx_i[cur_ext[pos[k]]], b.idx_j[jj[k]]))  # type: ignore[arg-type]
             continue
-        c = dix.take(pos) * gx + diy.take(pos) * gy + diz.take(pos) * gz
+        ga = al_j.take(jj)
+        ai = ale.take(pos)
+        c = ai * ga + ui * gx + vi * gy  # d_i . d_j
         sc1 = c < cos_t  # alpha > theta, with arccos itself near the boundary
         band = np.flatnonzero(np.abs(c - cos_t) < _ARCCOS_BAND)
         sc1[band] = np.arccos(np.clip(c[band], -1.0, 1.0)) > theta
         # Scenario 1: (a x d_j).(d_i x d_j) = a.d_i - (a.d_j)(d_i.d_j) and |m|^2 = 1 - c^2,
         # well conditioned since alpha > theta.
-        k1 = np.flatnonzero(coplanar & sc1)
-        p1, q1, c1 = pos[k1], jj[k1], c[k1]
-        aj1 = A_j.take(q1)
-        m2 = 1.0 - c1 * c1
+        aj = a_norm * ga  # a . d_j
+        m2 = 1.0 - c * c
         with np.errstate(divide="ignore", invalid="ignore"):
-            s = (ai_ext.take(p1) - aj1 * c1) / m2
-        anti = np.flatnonzero(m2 < _ANTIPARALLEL_M2)
+            s = (a_norm * ai - aj * c) / m2
+        u = s * c - aj
+        rj = b.r_j.take(jj)
+        # Cheap, conservative pre-selection before the per-sample work (most coplanar pairs
+        # cross behind one of the sensors); the labeller applies the exact filters again.
+        # Nearly antiparallel pairs always go on: their s is recomputed below.
+        anti_m = m2 < _ANTIPARALLEL_M2
+        pre = (s >= 0.0) & (s <= rmax) & (u >= 0.0) & (u <= rmax) & (u - rj <= w_cut)
+        k1 = np.flatnonzero(coplanar & sc1 & (pre | anti_m))
+        s1, c1, aj1 = s.take(k1), c.take(k1), aj.take(k1)
+        anti = np.flatnonzero(anti_m.take(k1))
         if len(anti):
-            # nearly antiparallel: 1 - c^2 loses precision, use the cross product like scenario 2
-            di_a = b.d_i[cur_ext.take(p1[anti])]
-            dj_a = b.d_j[q1[anti]]
+            # 1 - c^2 loses precision here: |m|^2 and s_q from the cross product (as scenario 2)
+            di_a = b.d_i[cur_ext.take(pos.take(k1[anti]))]
+            dj_a = b.d_j[jj.take(k1[anti])]
             m = np.cross(di_a, dj_a)
             m2a = np.einsum("kc,kc->k", m, m)
             with np.errstate(divide="ignore", invalid="ignore"):
-                s[anti] = np.einsum("kc,kc->k", np.cross(a, dj_a), m) / m2a
-            s[anti[m2a <= DEGENERATE_M2]] = np.nan  # parallel centre lines: skipped
-        u = s * c1 - aj1
-        keep, label, w = labeller(s, u, b.r_j.take(q1))
+                s1[anti] = np.einsum("kc,kc->k", np.cross(a, dj_a), m) / m2a
+            s1[anti[m2a <= DEGENERATE_M2]] = np.nan  # parallel centre lines: skipped
+        u1 = s1 * c1 - aj1
+        keep, label, w = labeller(s1, u1, rj.take(k1))
         kk = np.flatnonzero(keep)
+        k1 = k1.take(kk)
         parts.append(
             (
-                b.idx_i.take(cur_ext.take(p1.take(kk))),
-                b.idx_j.take(q1.take(kk)),
-                np.zeros(len(kk), np.int8),
-                s.take(kk),
+                b.idx_i.take(cur_ext.take(pos.take(k1))),
+                b.idx_j.take(jj.take(k1)),
+                np.zeros(len(k1), np.int8),
+                s1.take(kk),
                 label.take(kk),
                 w.take(kk),
                 1,
