@@ -156,6 +156,12 @@ def test_label_cache_command_and_reuse(nus, tmp_path, monkeypatch):
     )
     ds = NuScenesDataset(root, version="v1.0-mini", label_cache=cache)
     assert np.array_equal(ds.sequence("scene-0061")[2].mos, driving[20].mos)
+    # a cache written with other rule settings is not used
+    assert nl.load_scene_labels(cache / "scene-0061.npz", nl.rule_id(0.0, None)) is None
+    assert nl.load_scene_labels(cache / "scene-0061.npz", nl.rule_id()) is not None
+    bare = NuScenesDataset(root, label_cache=cache, box_margin=0.0, shutter_window=None)
+    with pytest.raises(AssertionError, match="recomputed"):
+        bare.sequence("scene-0061")[0]
 
 
 def test_quaternion_round_trip():

@@ -149,13 +149,26 @@ def labels_nuscenes(
         None, help="cache folder (default: DATAROOT/topmos_labels/VERSION)"
     ),
     force: bool = typer.Option(False, help="recompute scenes already cached"),
+    box_margin: float = typer.Option(
+        0.1, help="m added per box side for the lidarseg-checked test"
+    ),
+    shutter: bool = typer.Option(True, help="sweep moving boxes over +-0.05 s (rolling shutter)"),
 ) -> None:
     """Compute the refined MOS labels of every keyframe once (paper appendix rule) and cache them."""
     from topmos.data.readers import DatasetError
     from topmos.data.readers.nuscenes_labels import build_label_cache
 
     try:
-        stats = build_label_cache(dataroot, version, cache, force=force)
+        from topmos.data.readers.nuscenes_labels import SHUTTER_WINDOW
+
+        stats = build_label_cache(
+            dataroot,
+            version,
+            cache,
+            force=force,
+            box_margin=box_margin,
+            shutter_window=SHUTTER_WINDOW if shutter else None,
+        )
     except DatasetError as exc:
         _fail(exc)
     console = Console()

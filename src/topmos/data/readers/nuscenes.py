@@ -30,10 +30,13 @@ import numpy as np
 from topmos.data.classes import NUSC_32_TO_16, NUSC_LIDARSEG_NAMES, Cls, nusc_category_group
 from topmos.data.readers import Dataset, DatasetError, check_not_empty, finite_mask
 from topmos.data.readers.nuscenes_labels import (
+    BOX_MARGIN,
+    SHUTTER_WINDOW,
     KeyframeLabels,
     default_cache_dir,
     keyframe_labels,
     load_scene_labels,
+    rule_id,
 )
 from topmos.data.scan import Boxes, Scan, Sequence
 
@@ -160,7 +163,9 @@ class NuScenesSequence(Sequence):
 
     @cached_property
     def _cached_labels(self) -> dict[str, KeyframeLabels] | None:
-        return load_scene_labels(self.dataset.label_cache / f"{self.name}.npz")
+        return load_scene_labels(
+            self.dataset.label_cache / f"{self.name}.npz", self.dataset.label_rule
+        )
 
     def _points(self, index: int) -> tuple[np.ndarray, np.ndarray | None, Path]:
         """Finite rows (N, 5), their lidarseg labels (N,) or None, and the file path."""
@@ -186,7 +191,13 @@ class NuScenesSequence(Sequence):
         """The refined MOS labels of keyframe ``index`` (no cache)."""
         cloud, seg, _ = self._points(index)
         return keyframe_labels(
-            self.nusc, self.sd_tokens[index], cloud[:, :3], seg, self.instance_ids
+            self.nusc,
+            self.sd_tokens[index],
+            cloud[:, :3],
+            seg,
+            self.instance_ids,
+            box_margin=self.dataset.box_margin,
+            shutter_window=self.dataset.shutter_window,
         )
 
     def load(self, index: int) -> Scan:
@@ -194,7 +205,7 @@ class NuScenesSequence(Sequence):
         cloud, seg, path = self._points(index)
         labels = (self._cached_labels or {}).get(tok)
         if labels is None or len(labels.mos) != len(cloud):
-            labels = keyframe_labels(self.nusc, tok, cloud[:, :3], seg, self.instance_ids)
+            labels = self.compute_labels(index)
         state = dict(zip(labels.ann_tokens, labels.ann_state.tolist(), strict=True))
         pose = self._poses[index]
         # the keyframe's annotations (what the devkit's get_sample_data returns, same order),
@@ -269,6 +280,8 @@ class NuScenesDataset(Dataset):
 
     version: table folder (detected when there is exactly one ``v1.0-*`` folder).
     label_cache: folder of cached MOS labels (default ``<dataroot>/topmos_labels/<version>``).
+    box_margin / shutter_window: label-rule settings (see :mod:`.nuscenes_labels`);
+    ``box_margin=0, shutter_window=None`` gives the bare rule with tight boxes.
     """
 
     kind = "nuscenes"
@@ -280,8 +293,13 @@ class NuScenesDataset(Dataset):
         label_cache: Path | str | None = None,
         beam_divergence: float = NUSC_BEAM_DIVERGENCE,
         verbose: bool = False,
+        box_margin: float = BOX_MARGIN,
+        shutter_window: tuple[float, float] | None = SHUTTER_WINDOW,
     ):
         super().__init__(root)
+        self.box_margin = float(box_margin)
+        self.shutter_window = None if shutter_window is None else tuple(shutter_window)
+        self.label_rule = rule_id(self.box_margin, self.shutter_window)
         if version is None:
             found = sorted(p.name for p in self.root.glob("v1.0-*") if p.is_dir())
             if len(found) != 1:

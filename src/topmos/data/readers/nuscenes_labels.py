@@ -256,9 +256,19 @@ def default_cache_dir(dataroot: Path, version: str) -> Path:
     return Path(dataroot) / "topmos_labels" / version
 
 
-def save_scene_labels(path: Path, labels: dict[str, KeyframeLabels]) -> None:
+def rule_id(
+    box_margin: float = BOX_MARGIN, shutter_window: tuple[float, float] | None = SHUTTER_WINDOW
+) -> str:
+    """Identifies the rule and its settings; a cache written with another one is recomputed."""
+    w = "none" if shutter_window is None else f"{shutter_window[0]:g},{shutter_window[1]:g}"
+    return f"{LABEL_RULE};margin={box_margin:g};shutter={w}"
+
+
+def save_scene_labels(
+    path: Path, labels: dict[str, KeyframeLabels], rule: str | None = None
+) -> None:
     """Write one scene's keyframe labels atomically (``path`` ends with .npz)."""
-    arrays: dict[str, np.ndarray] = {"rule": np.array(LABEL_RULE)}
+    arrays: dict[str, np.ndarray] = {"rule": np.array(rule or rule_id())}
     for tok, lab in labels.items():
         arrays[f"{tok}/mos"] = lab.mos
         arrays[f"{tok}/instance"] = lab.instance
@@ -273,12 +283,12 @@ def save_scene_labels(path: Path, labels: dict[str, KeyframeLabels]) -> None:
     os.replace(tmp, path)
 
 
-def load_scene_labels(path: Path) -> dict[str, KeyframeLabels] | None:
-    """A scene's cached labels, or None when absent or written by another rule version."""
+def load_scene_labels(path: Path, rule: str | None = None) -> dict[str, KeyframeLabels] | None:
+    """A scene's cached labels, or None when absent or written by another rule / settings."""
     if not path.is_file():
         return None
     with np.load(path, allow_pickle=False) as z:
-        if "rule" not in z.files or str(z["rule"]) != LABEL_RULE:
+        if "rule" not in z.files or str(z["rule"]) != (rule or rule_id()):
             return None
         toks = sorted({k.split("/")[0] for k in z.files if "/" in k})
         return {
@@ -301,20 +311,29 @@ def build_label_cache(
     cache_dir: Path | str | None = None,
     force: bool = False,
     progress: bool = True,
+    box_margin: float = BOX_MARGIN,
+    shutter_window: tuple[float, float] | None = SHUTTER_WINDOW,
 ) -> dict[str, Any]:
     """Compute and cache the MOS labels of every keyframe of every scene; returns statistics.
 
-    Scenes already cached with the current rule are skipped (resumable) unless ``force``.
+    Scenes already cached with the current rule and settings are skipped (resumable) unless
+    ``force``. ``box_margin=0, shutter_window=None`` gives the bare rule (tight boxes only).
     Statistics: points per MOS state, ego points, annotations per (group, state), per scene.
     Also written to ``<cache_dir>/stats.json``.
     """
     from topmos.data.readers.nuscenes import NuScenesDataset
 
-    ds = NuScenesDataset(dataroot, version=version, label_cache=cache_dir)
+    ds = NuScenesDataset(
+        dataroot,
+        version=version,
+        label_cache=cache_dir,
+        box_margin=box_margin,
+        shutter_window=shutter_window,
+    )
     out_dir = ds.label_cache
     stats: dict[str, Any] = {
         "version": version,
-        "rule": LABEL_RULE,
+        "rule": ds.label_rule,
         "keyframes": 0,
         "points": {"static": 0, "moving": 0, "unknown": 0},
         "ego_points": 0,
@@ -329,10 +348,10 @@ def build_label_cache(
         for name in names:
             seq = ds.sequence(name)
             path = out_dir / f"{name}.npz"
-            labels = None if force else load_scene_labels(path)
+            labels = None if force else load_scene_labels(path, ds.label_rule)
             if labels is None or set(labels) != set(seq.sd_tokens):
                 labels = {tok: seq.compute_labels(i) for i, tok in enumerate(seq.sd_tokens)}
-                save_scene_labels(path, labels)
+                save_scene_labels(path, labels, ds.label_rule)
             sc = {"keyframes": len(labels), "moving": 0, "static": 0, "unknown": 0, "ego": 0}
             for lab in labels.values():
                 for key, val in (("static", 0), ("moving", 1), ("unknown", -1)):
