@@ -105,7 +105,10 @@ def simulate(
         None, "--preview", help="PNG: BEV of the first keyframe of the first sequence."
     ),
     keyframes_only: bool = typer.Option(
-        False, "--keyframes-only", help="Ray-cast only the keyframes (skip in-between sweeps)."
+        False,
+        "--keyframes-only",
+        help="Ray-cast only the keyframes (skip in-between sweeps). Always on for --format kitti, "
+        "which stores keyframes only.",
     ),
     world: Path | None = typer.Option(None, "--world", help="YAML file with WorldConfig knobs."),
     overrides: list[str] = typer.Option(
@@ -141,6 +144,8 @@ def simulate(
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=2) from exc
     sensor = get_sensor(preset)
+    # the KITTI layout stores keyframes only: casting the sweeps in between would be wasted work
+    keyframes_only = keyframes_only or fmt == "kitti"
     kf = sensor.keyframe_every
     n_sweeps = scans * kf
     per_seq = scans if keyframes_only else n_sweeps
