@@ -64,9 +64,11 @@ def brute_force_pairs(
 
 
 def _fast_child(sample, theta, settings, q) -> None:
-    t0 = time.perf_counter()
-    arrays, stats = compute_entry(sample, theta, settings)
-    t_entry = time.perf_counter() - t0
+    t_entry = np.inf
+    for _ in range(2):  # best of two: the machine may be shared
+        t0 = time.perf_counter()
+        arrays, stats = compute_entry(sample, theta, settings)
+        t_entry = min(t_entry, time.perf_counter() - t0)
     t0 = time.perf_counter()
     n_sorted = sum(
         len(temporal_overlap(sample.current.points, a.points, a.origin, theta))
@@ -85,6 +87,7 @@ def main() -> None:
     ap.add_argument("--keyframe", type=int, default=6)
     ap.add_argument("--skip-brute", action="store_true")
     args = ap.parse_args()
+    print(f"load average (1 min): {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
     try:
         os.sched_setaffinity(0, {min(os.sched_getaffinity(0))})
     except (AttributeError, OSError):

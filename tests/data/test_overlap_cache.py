@@ -67,6 +67,15 @@ def seqs():
     return [_sequence("seq-a", seed=1), _sequence("seq-b", n_scans=6, seed=2)]
 
 
+def test_sequence_names_with_slashes(tmp_path):
+    seq = _sequence("drive/2024 run", n_scans=5, seed=4)
+    preprocess([seq], tmp_path, SETTINGS, progress=False)
+    cache = OverlapCache(tmp_path)
+    assert cache.keyframes() == [("drive/2024 run", 2)]
+    assert len(cache.load("drive/2024 run", 2)) > 0
+    assert [p.name for p in (tmp_path / "entries").iterdir()] == ["drive%2F2024%20run"]
+
+
 def _files(root: Path) -> dict[str, bytes]:
     return {
         str(p.relative_to(root)): p.read_bytes()

@@ -45,6 +45,7 @@ import json
 import os
 import struct
 import time
+import urllib.parse
 import zlib
 from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
@@ -341,7 +342,9 @@ def compute_entry(
 
 
 def entry_path(root: Path, sequence: str, index: int) -> Path:
-    return Path(root) / "entries" / sequence / f"{index:06d}{ENTRY_SUFFIX}"
+    """CACHE/entries/<sequence, %-quoted so any name is one folder>/<index>.top"""
+    folder = urllib.parse.quote(sequence, safe="-_.")
+    return Path(root) / "entries" / folder / f"{index:06d}{ENTRY_SUFFIX}"
 
 
 @dataclass
@@ -666,7 +669,7 @@ class OverlapCache:
         """(sequence, index) of every entry file present (not checked; see :meth:`verify`)."""
         out = []
         for name in sorted(self._keys):
-            folder = self.root / "entries" / name
+            folder = entry_path(self.root, name, 0).parent
             if folder.is_dir():
                 for f in sorted(folder.glob(f"*{ENTRY_SUFFIX}")):
                     if f.stem.isdigit():

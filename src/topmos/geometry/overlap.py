@@ -48,7 +48,9 @@ and take the whole range. Current beams are sorted by ``psi = phi mod pi``; each
 window is found by binary search in the sorted angles (extended by ``+-pi`` for the wrap-around).
 The window is widened by ``WINDOW_SLACK`` (and the bound by ``BOUND_SLACK``), far above the
 float64 rounding of the angles, so it is a *superset* of the coplanar pairs; the exact test above
-is then applied to every candidate, so the result equals the all-pairs search. The cost is the
+is then applied to every candidate (evaluated in the rotated basis ``(â, e1, e2)`` as
+``|v_i u_j - u_i v_j| <= sin(theta/2) rho_i``, the same quantity times ``rho_i``), so the result
+equals the all-pairs search. The cost is the
 number of candidates (~ the number of coplanar pairs) plus ``O((N + M) log N)``, in chunks of at most
 ``chunk_size`` candidates. The static case uses a hash grid on the unit directions with cells at
 least the chord ``2 sin(theta/2)`` wide (27 neighbour cells), then the exact ``alpha <= theta`` test.
