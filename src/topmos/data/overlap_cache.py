@@ -520,8 +520,8 @@ def preprocess(
 
     job = _Job(out, settings, list(sequences), keys, thetas)
     total = sum(len(ks) for _, ks in todo)
-    with _progress(progress, total) as advance:
-        for results in _execute(job, todo, workers):
+    with _Executor(job, todo, workers) as executor, _progress(progress, total) as advance:
+        for results in executor:
             for name, k, stats in results:
                 manifest[f"{name}/{k}"] = stats
                 report.computed += 1
@@ -535,25 +535,47 @@ def preprocess(
     return report
 
 
-def _execute(job: _Job, todo: list[tuple[int, list[int]]], workers: int) -> Iterable[list]:
-    if not todo:
-        return
-    if workers == 1 or len(todo) == 1:
-        _init_worker(job)
-        for pos, ks in todo:
-            yield _run_chunk(pos, ks)
-        return
-    import multiprocessing as mp
-    from concurrent.futures import ProcessPoolExecutor, as_completed
+class _Executor:
+    """Runs the chunks in this process or in a process pool; entering it forks the workers and
+    submits every chunk *before* the progress bar starts its thread. Iterate for the results."""
 
-    methods = mp.get_all_start_methods()
-    ctx = mp.get_context("fork" if "fork" in methods else "spawn")
-    with ProcessPoolExecutor(
-        max_workers=workers, mp_context=ctx, initializer=_init_worker, initargs=(job,)
-    ) as pool:
-        futures = [pool.submit(_run_chunk, pos, ks) for pos, ks in todo]
-        for fut in as_completed(futures):
+    def __init__(self, job: _Job, todo: list[tuple[int, list[int]]], workers: int):
+        self.job, self.todo, self.workers = job, todo, workers
+        self.pool = None
+        self.futures: list = []
+
+    def __enter__(self) -> _Executor:
+        if self.workers > 1 and len(self.todo) > 1:
+            import multiprocessing as mp
+            from concurrent.futures import ProcessPoolExecutor
+
+            methods = mp.get_all_start_methods()
+            ctx = mp.get_context("fork" if "fork" in methods else "spawn")
+            self.pool = ProcessPoolExecutor(
+                max_workers=self.workers,
+                mp_context=ctx,
+                initializer=_init_worker,
+                initargs=(self.job,),
+            )
+            self.futures = [self.pool.submit(_run_chunk, pos, ks) for pos, ks in self.todo]
+        return self
+
+    def __iter__(self) -> Iterable[list]:
+        if self.pool is None:
+            _init_worker(self.job)
+            for pos, ks in self.todo:
+                yield _run_chunk(pos, ks)
+            return
+        from concurrent.futures import as_completed
+
+        for fut in as_completed(self.futures):
             yield fut.result()
+
+    def __exit__(self, *exc: object) -> None:
+        if self.pool is not None:
+            for f in self.futures:
+                f.cancel()
+            self.pool.shutdown(wait=True)
 
 
 class _progress:
@@ -608,7 +630,15 @@ def write_manifest(root: Path | str) -> dict[str, Any]:
             merged.update(json.loads(f.read_text()))
         except (OSError, json.JSONDecodeError):
             continue  # a shard manifest being replaced; --verify rebuilds from the entries
-    body = {"keyframes": dict(sorted(merged.items())), "totals": _totals(merged.values())}
+
+    def natural(item: tuple[str, Any]) -> tuple[str, int]:
+        name, _, idx = item[0].rpartition("/")
+        return name, int(idx) if idx.isdigit() else -1
+
+    body = {
+        "keyframes": dict(sorted(merged.items(), key=natural)),
+        "totals": _totals(merged.values()),
+    }
     atomic_write(root / "manifest.json", json.dumps(body, indent=1, sort_keys=True).encode())
     return body
 
