@@ -60,7 +60,9 @@ def plot_overlap_bev(
         current_points[:, 0], current_points[:, 1], s=0.3, c="0.25", linewidths=0, zorder=2.5
     )
     # draw free first, then unknown, then occupied on top (the rare class must stay visible)
+    grow = float(np.clip(np.sqrt(100_000 / max(len(label), 1)), 1.0, 6.0))  # few samples: bigger
     for k, size in ((0, 0.4), (2, 0.8), (1, 1.5)):
+        size *= grow
         m = label == k
         if m.any():
             ax.scatter(
