@@ -22,7 +22,7 @@ Deviations from the authors' ports (baselines.md section 1.6), all deliberate:
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -64,6 +64,12 @@ class AlsoTask(PretextTask):
     name = "also"
     config_class = AlsoConfig
     schedule = Schedule(epochs=200, batch_size=4, lr_start=1e-4, lr_max=1e-3)
+    #: per-profile overrides of the run config: ALSO's targets need no adjacent scans (keyframes
+    #: need only their input window)
+    profiles: ClassVar[dict[str, dict[str, Any]]] = {
+        "paper": {"data": {"n_past": 0, "n_future": 0}},
+        "cpu-small": {"data": {"n_past": 0, "n_future": 0}, "pretext": {"n_queries": 512}},
+    }
     config: AlsoConfig
 
     def __init__(self, feature_dim: int, config: AlsoConfig | None = None):
@@ -159,4 +165,5 @@ class AlsoTask(PretextTask):
                 l_int = (out[m, 1] - target[m]).abs().mean()
                 loss = loss + self.config.intensity_weight * l_int
                 logs["intensity_l1"] = l_int.detach()
+        logs["loss"] = loss.detach()
         return loss, logs

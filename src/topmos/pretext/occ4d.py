@@ -23,7 +23,7 @@ used to place the rays: fine for pre-training, and the same as the original.
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -76,6 +76,15 @@ class Occ4DTask(PretextTask):
     name = "occ4d"
     config_class = Occ4DConfig
     schedule = Schedule(epochs=50, batch_size=2, lr_start=8e-5, lr_max=8e-4)
+    #: per-profile overrides of the run config: targets are the future sweeps only; the CPU
+    #: profile uses a 1 m grid (140 x 140 x 9 cells) and fewer rays
+    profiles: ClassVar[dict[str, dict[str, Any]]] = {
+        "paper": {"data": {"n_past": 0}},
+        "cpu-small": {
+            "data": {"n_past": 0},
+            "pretext": {"cell": 1.0, "rays_per_sweep": 200, "head_channels": 32},
+        },
+    }
     config: Occ4DConfig
 
     def __init__(self, feature_dim: int, config: Occ4DConfig | None = None):
@@ -185,6 +194,7 @@ class Occ4DTask(PretextTask):
         loss = err.mean()
         with torch.no_grad():
             logs = {
+                "loss": loss.detach(),
                 "l1": loss.detach(),
                 "abs_rel": (err / r.target[v].clamp_min(1e-3)).mean(),
                 "valid_rays": v.float().sum(),

@@ -24,7 +24,7 @@ not the 4D UNet's voxel output over all time slices; future occupancy is decoded
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 import torch
@@ -152,6 +152,15 @@ class UnoTask(PretextTask):
     name = "uno"
     config_class = UnoConfig
     schedule = Schedule(epochs=50, batch_size=16, lr_start=8e-5, lr_max=8e-4)
+    #: per-profile overrides of the run config: targets are the current and future sweeps; the
+    #: CPU profile uses a 1 m BEV (140 x 140), a narrower neck and fewer rays
+    profiles: ClassVar[dict[str, dict[str, Any]]] = {
+        "paper": {"data": {"n_past": 0}},
+        "cpu-small": {
+            "data": {"n_past": 0},
+            "pretext": {"bev_cell": 1.0, "bev_channels": 32, "rays_per_sweep": 200},
+        },
+    }
     config: UnoConfig
 
     def __init__(self, feature_dim: int, config: UnoConfig | None = None):
@@ -259,6 +268,7 @@ class UnoTask(PretextTask):
         with torch.no_grad():
             pred, occ = logit > 0, label > 0.5
             logs = {
+                "loss": loss.detach(),
                 "bce": loss.detach(),
                 "accuracy": (pred == occ).float().mean(),
                 "iou_occupied": (pred & occ).sum().float()
