@@ -126,11 +126,11 @@ def subm_kernel_map(
     if center > 0 and n > 0:
         queries = skeys.unsqueeze(0) + dkeys.unsqueeze(1)  # (K/2, N), sorted along each row
         pos = torch.searchsorted(skeys, queries).clamp_(max=n - 1)
-        found = skeys[pos] == queries
-        for k in range(center):
-            hit = found[k]
-            o = perm[hit]  # output row (sorted position -> row)
-            i = perm[pos[k][hit]]  # neighbour at o + d_k
+        hit_k, hit_col = torch.nonzero(skeys[pos] == queries, as_tuple=True)  # row-major: by k
+        o_all = perm[hit_col]  # output row (sorted position -> row)
+        i_all = perm[pos[hit_k, hit_col]]  # its neighbour at o + d_k
+        counts = torch.bincount(hit_k, minlength=center).tolist()
+        for k, (i, o) in enumerate(zip(i_all.split(counts), o_all.split(counts), strict=True)):
             in_idx[k], out_idx[k] = i, o
             # mirror: offset -d_k has kernel index num_k - 1 - k, pair (o, i)
             in_idx[num_k - 1 - k], out_idx[num_k - 1 - k] = o, i
@@ -221,7 +221,8 @@ class SparseConvFunction(torch.autograd.Function):
 def krsc_to_kio(weight: Tensor) -> Tensor:
     """spconv KRSC weight ``[C_out, k0..k3, C_in]`` -> ``[K, C_in, C_out]`` (same kernel order)."""
     c_out, c_in = weight.shape[0], weight.shape[-1]
-    return weight.reshape(c_out, -1, c_in).permute(1, 2, 0)
+    # contiguous: per-offset matmuls on a strided view are several times slower
+    return weight.reshape(c_out, -1, c_in).permute(1, 2, 0).contiguous()
 
 
 def sparse_conv(x: Tensor, weight_krsc: Tensor, kmap: KernelMap) -> Tensor:
