@@ -175,3 +175,14 @@ def test_engine_errors():
     )
     with pytest.raises(KeyError, match="nope"):
         up(x)
+
+
+def test_shared_indice_key_with_different_sites_is_an_error():
+    idx = random_sites(200, SHAPE)
+    m = E.SubMConv4d(1, 1, 3, indice_key="lvl", engine="torch")
+    x = E.make_sparse_tensor(torch.ones(idx.shape[0], 1), idx, SHAPE, 2, "torch")
+    m(x)
+    y = E.make_sparse_tensor(torch.ones(10, 1), idx[:10], SHAPE, 2, "torch")
+    y.maps = x.maps  # same cache, different sites
+    with pytest.raises(ValueError, match="one key per level"):
+        m(y)

@@ -122,6 +122,11 @@ class _TorchSubM(_Conv):
         if kmap is None:
             kmap = subm_kernel_map(x.indices, x.spatial_shape, self.kernel_size)
             x.maps[cache_key] = kmap
+        elif kmap.n_out != x.indices.shape[0]:
+            raise ValueError(
+                f"SubMConv4d: indice_key {self.indice_key!r} is shared by tensors with different "
+                f"sites ({kmap.n_out} vs {x.indices.shape[0]}); use one key per level"
+            )
         return x.replace_feature(self._add_bias(sparse_conv(x.features, self.weight, kmap)))
 
 

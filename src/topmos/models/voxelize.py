@@ -83,7 +83,9 @@ def voxelize(
     if int(b.max()) >= nb:
         raise ValueError(f"voxelize: batch index {int(b.max())} >= batch_size {nb}")
     # float64 quantisation so that large metric coordinates do not shift voxel boundaries
-    q = torch.floor(points.double() / voxel_size).long()
+    # (MPS has no float64: float32 there)
+    wide = points.float() if points.device.type == "mps" else points.double()
+    q = torch.floor(wide / voxel_size).long()
     grid = torch.cat([q, time_index.long().unsqueeze(1)], dim=1)  # (M, 4) [x, y, z, t]
     align = 2**levels
     origin = grid.min(dim=0).values
