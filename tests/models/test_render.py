@@ -119,3 +119,14 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def test_half_precision_density_renders_in_float32():
+    grid = BoxGrid((0.0, 0.0, 0.0), (40.0, 2.0, 2.0), 0.2)
+    sigma = torch.full((1, *grid.shape_zyx), 1e-3)
+    o = torch.tensor([[0.1, 1.0, 1.0]])
+    e = torch.tensor([[39.0, 1.0, 1.0]])
+    ref = render_depth(sigma, o, e, grid)
+    half = render_depth(sigma.half(), o, e, grid)
+    assert half.depth.dtype == torch.float32
+    torch.testing.assert_close(half.depth, ref.depth, rtol=1e-3, atol=1e-3)

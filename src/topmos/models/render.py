@@ -143,9 +143,10 @@ def _depth_from_segments(
     sum_{j<=k} delta_j`` it equals ``t_entry + sum_k T_{k-1} delta_k`` (transmittance at the start
     of each segment times its length), which needs no exit distances and no concatenation.
     """
-    dt = sigma_flat.dtype
+    # at least float32: sums over ~1e3 segments of depths ~1e3 cells are too coarse in half
+    dt = torch.promote_types(sigma_flat.dtype, torch.float32)
     length = length.to(dt)
-    od = sigma_flat[cell] * length  # optical depth of each segment
+    od = sigma_flat[cell].to(dt) * length  # optical depth of each segment
     tau_before = torch.cumsum(od, dim=1) - od
     return t_entry.to(dt) + (torch.exp(-tau_before) * length).sum(1)
 
@@ -206,9 +207,9 @@ def render_depth(
         else:
             d = _depth_from_segments(sigma_flat, c.cell, c.length, c.t_entry)
         outs.append(d)
-    depth_cells = torch.cat(outs) if outs else sigma_flat.new_zeros(0)
+    depth_cells = torch.cat(outs) if outs else sigma_flat.new_zeros(0, dtype=torch.float32)
     true_range = (end.to(torch.float64) - origin.to(torch.float64)).norm(dim=1).to(sigma.device)
-    target = torch.minimum(true_range, seg.t_exit * grid.cell).to(sigma.dtype)
+    target = torch.minimum(true_range, seg.t_exit * grid.cell).to(depth_cells.dtype)
     valid = seg.valid
     depth = torch.where(valid, depth_cells * grid.cell, torch.zeros_like(depth_cells))
     return RenderedDepth(depth=depth, target=torch.where(valid, target, 0.0), valid=valid)
