@@ -1,0 +1,322 @@
+"""Data for pre-training: (sequence, keyframe) pairs -> augmented 4D inputs + method targets.
+
+One item (in a data-loader worker, numpy only)::
+
+    rng     = default_rng([seed, epoch, item])        # reproducible whatever the worker layout
+    sample  = SampleBuilder(sequence, ...)[keyframe]   # current-frame 4D sample
+    aug     = Augmentation.sample(rng, augment)        # ONE transform for inputs and targets
+    points  = aug.input_points(sample.input_points, rng)
+    targets = task.make_targets(sample, aug, rng, cache_entry)
+
+:class:`PretrainCollate` stacks a batch: input points with their time and batch index, the rows
+of every sample's current points (``current_index``, sample 0's first: the order the methods'
+beam indices assume) and ``task.collate(...)``.
+
+:class:`EpochSampler` shuffles per epoch with a seeded permutation, splits the items over DDP
+ranks itself (Lightning's ``set_epoch`` hook gives it the epoch) and yields ``(item, epoch)`` so
+that each item's random draws depend only on the seed, the epoch and the item.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Iterator
+from pathlib import Path
+from typing import Any
+
+import lightning as L
+import numpy as np
+import torch
+from torch.utils.data import DataLoader, Dataset, Sampler
+
+from topmos.data.sample import SampleBuilder
+from topmos.data.scan import Sequence
+from topmos.geometry.augment import Augmentation, AugmentConfig
+from topmos.pretext.base import PretextTask
+from topmos.training.config import DataSettings, PretrainConfig
+
+
+def full_window_keyframes(n_scans: int, data: DataSettings) -> list[int]:
+    """Keyframes of a sequence of ``n_scans`` with complete input, past and future windows."""
+    back = max(data.n_input - 1, data.n_past) * data.stride
+    ahead = data.n_future * data.stride
+    return list(range(back, n_scans - ahead))
+
+
+class PretrainDataset(Dataset):
+    """Augmented 4D samples and their pre-training targets.
+
+    sequences: the sequences to draw keyframes from.
+    task: the pre-training method (only its numpy ``make_targets`` runs here).
+    keyframes: (sequence position, scan index) pairs; default: every full-window keyframe (or
+        every keyframe when ``data.full_window`` is off), intersected with the cache's entries.
+    cache: an overlap cache with ``load(sequence_name, index)`` (methods that need one).
+    """
+
+    def __init__(
+        self,
+        sequences: list[Sequence],
+        task: PretextTask,
+        data: DataSettings,
+        augment: AugmentConfig,
+        seed: int = 0,
+        cache: Any | None = None,
+        keyframes: list[tuple[int, int]] | None = None,
+    ):
+        if task.needs_overlap_cache and cache is None:
+            raise ValueError(
+                f"method {task.name!r} needs the overlap cache: run `topmos preprocess DATA --out "
+                "CACHE` and pass --cache CACHE"
+            )
+        self.sequences = sequences
+        self.task = task
+        self.data = data
+        self.augment = augment
+        self.seed = int(seed)
+        self.cache = cache
+        if keyframes is None:
+            keyframes = self._default_keyframes()
+        if not keyframes:
+            raise ValueError(
+                "no training keyframes: the sequences are shorter than the input + adjacent "
+                f"window ({data.n_input} input, {data.n_past} past, {data.n_future} future scans, "
+                f"stride {data.stride}) or the cache has no entries for them"
+            )
+        self.keyframes = keyframes
+        self._builders: dict[int, SampleBuilder] = {}
+
+    def _default_keyframes(self) -> list[tuple[int, int]]:
+        keys: list[tuple[int, int]] = []
+        cached = None
+        if self.task.needs_overlap_cache and self.cache is not None:
+            cached = set(self.cache.keyframes())
+        for s, seq in enumerate(self.sequences):
+            n = len(seq)
+            ks = full_window_keyframes(n, self.data) if self.data.full_window else range(n)
+            for k in ks:
+                if cached is None or (seq.name, k) in cached:
+                    keys.append((s, k))
+        if self.data.max_samples is not None and len(keys) > self.data.max_samples:
+            rng = np.random.default_rng([self.seed, 7])
+            pick = np.sort(rng.choice(len(keys), self.data.max_samples, replace=False))
+            keys = [keys[i] for i in pick]
+        return keys
+
+    def __len__(self) -> int:
+        return len(self.keyframes)
+
+    def builder(self, s: int) -> SampleBuilder:
+        """The (per-process, lazily built) sample builder of sequence position ``s``."""
+        b = self._builders.get(s)
+        if b is None:
+            d = self.data
+            b = SampleBuilder(
+                self.sequences[s],
+                n_input=d.n_input,
+                n_past=d.n_past,
+                n_future=d.n_future,
+                stride=d.stride,
+                crop=d.crop,
+                min_range=d.min_range,
+            )
+            self._builders[s] = b
+        return b
+
+    def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
+        item, epoch = (key, 0) if isinstance(key, int | np.integer) else key
+        item, epoch = int(item), int(epoch)
+        s, k = self.keyframes[item]
+        rng = np.random.default_rng([self.seed, epoch, item])
+        sample = self.builder(s)[k]
+        aug = Augmentation.sample(rng, self.augment)
+        points = aug.input_points(sample.input_points, rng).astype(np.float32)
+        entry = None
+        if self.task.needs_overlap_cache:
+            entry = self.cache.load(sample.sequence, k)
+        targets = self.task.make_targets(sample, aug, rng, entry)
+        return {
+            "points": points,
+            "time": np.asarray(sample.input_time, dtype=np.int64),
+            "n_current": int(sample.n_current),
+            "targets": targets,
+            "key": (sample.sequence, int(k)),
+        }
+
+
+class PretrainCollate:
+    """Batch items of :class:`PretrainDataset` (picklable: runs in the workers).
+
+    Returns ``points`` (M, 3) float32, ``time_index`` (M,) int64, ``batch_index`` (M,) int64,
+    ``current_index`` (sum N_b,) int64 rows of the current points (sample 0's first),
+    ``n_current`` (B,) int64, ``targets`` (``task.collate``), ``keys`` [(sequence, index)].
+    """
+
+    def __init__(self, task: PretextTask):
+        self.task = task
+
+    def __call__(self, items: list[dict[str, Any]]) -> dict[str, Any]:
+        sizes = [len(it["points"]) for it in items]
+        starts = np.concatenate([[0], np.cumsum(sizes)[:-1]]).astype(np.int64)
+        n_cur = [it["n_current"] for it in items]
+        current = np.concatenate(
+            [s + np.arange(n, dtype=np.int64) for s, n in zip(starts, n_cur, strict=True)]
+        )
+        return {
+            "points": torch.from_numpy(np.concatenate([it["points"] for it in items])),
+            "time_index": torch.from_numpy(np.concatenate([it["time"] for it in items])),
+            "batch_index": torch.repeat_interleave(
+                torch.arange(len(items)), torch.tensor(sizes, dtype=torch.long)
+            ),
+            "current_index": torch.from_numpy(current),
+            "n_current": torch.tensor(n_cur, dtype=torch.long),
+            "targets": self.task.collate([it["targets"] for it in items], n_cur),
+            "keys": [it["key"] for it in items],
+        }
+
+
+class EpochSampler(Sampler):
+    """Seeded per-epoch shuffling split over ``num_replicas`` ranks; yields ``(item, epoch)``.
+
+    Like ``DistributedSampler`` (the index list is padded by wrapping around so every rank gets
+    the same number of items) but the epoch travels with each index.
+    """
+
+    def __init__(
+        self, n: int, shuffle: bool = True, seed: int = 0, num_replicas: int = 1, rank: int = 0
+    ):
+        if not 0 <= rank < num_replicas:
+            raise ValueError(f"rank {rank} not in [0, {num_replicas})")
+        self.n, self.shuffle, self.seed = int(n), shuffle, int(seed)
+        self.num_replicas, self.rank = int(num_replicas), int(rank)
+        self.epoch = 0
+
+    def set_epoch(self, epoch: int) -> None:
+        self.epoch = int(epoch)
+
+    def __len__(self) -> int:
+        return -(-self.n // self.num_replicas)
+
+    def __iter__(self) -> Iterator[tuple[int, int]]:
+        if self.shuffle:
+            order = np.random.default_rng([self.seed, 1, self.epoch]).permutation(self.n)
+        else:
+            order = np.arange(self.n)
+        total = len(self) * self.num_replicas
+        order = np.resize(order, total)  # wraps around to pad
+        for i in order[self.rank : total : self.num_replicas]:
+            yield int(i), self.epoch
+
+
+def seed_worker(worker_id: int) -> None:
+    """Seed numpy/random in a worker from torch's per-worker seed (items use their own rng)."""
+    import random
+
+    s = torch.initial_seed() % 2**32
+    np.random.seed(s)  # noqa: NPY002 - for third-party code that uses the global generator
+    random.seed(s)
+
+
+def open_sequences(data_path: str | Path, data: DataSettings) -> list[Sequence]:
+    """The sequences of ``data.split`` (and ``data.sequences``) of the dataset at ``data_path``."""
+    from topmos.data.readers import DatasetError
+    from topmos.data.registry import open_dataset
+
+    ds = open_dataset(data_path, kind=data.kind, **data.options)
+    seqs = ds.sequences(data.split)
+    if data.sequences is not None:
+        by_name = {s.name: s for s in seqs}
+        missing = [n for n in data.sequences if n not in by_name]
+        if missing:
+            raise DatasetError(
+                f"{data_path}: sequences {missing} not in split {data.split!r}; "
+                f"available: {sorted(by_name)}"
+            )
+        seqs = [by_name[n] for n in data.sequences]
+    if not seqs:
+        raise DatasetError(f"{data_path}: split {data.split!r} has no sequences")
+    return seqs
+
+
+def open_overlap_cache(cache_path: str | Path, data: DataSettings) -> Any:
+    """Open the overlap cache and check it was built with the run's sample-builder settings."""
+    from topmos.data.overlap_cache import OverlapCache
+
+    cache = OverlapCache(cache_path)
+    cache.check_builder(
+        n_past=data.n_past,
+        n_future=data.n_future,
+        stride=data.stride,
+        crop=data.crop,
+        min_range=data.min_range,
+    )
+    return cache
+
+
+class PretrainDataModule(L.LightningDataModule):
+    """Lightning wrapper: builds the dataset in ``setup`` and the seeded, DDP-aware loader.
+
+    Data come from ``data_path`` (opened with the registry, ``config.data`` selects split and
+    sequences) or, for programmatic use, from ``sequences`` given directly; the overlap cache
+    from ``cache_path`` (checked against the run's builder settings) or a ``cache`` object with
+    ``keyframes()`` and ``load(sequence, index)``.
+    """
+
+    def __init__(
+        self,
+        config: PretrainConfig,
+        task: PretextTask,
+        data_path: str | Path | None = None,
+        cache_path: str | Path | None = None,
+        sequences: list[Sequence] | None = None,
+        cache: Any | None = None,
+    ):
+        super().__init__()
+        if data_path is None and sequences is None:
+            raise ValueError("PretrainDataModule: give data_path or sequences")
+        self.config = config
+        self.task = task
+        self.data_path = Path(data_path) if data_path is not None else None
+        self.cache_path = Path(cache_path) if cache_path is not None else None
+        self._sequences = sequences
+        self._cache = cache
+        self.dataset: PretrainDataset | None = None
+
+    def setup(self, stage: str | None = None) -> None:
+        if self.dataset is not None:
+            return
+        cfg = self.config
+        if self._sequences is not None:
+            seqs = self._sequences
+        else:
+            seqs = open_sequences(self.data_path, cfg.data)
+        cache = self._cache
+        if self.task.needs_overlap_cache and cache is None:
+            if self.cache_path is None:
+                raise ValueError(
+                    f"method {cfg.method!r} needs the overlap cache: pass --cache CACHE "
+                    "(made by `topmos preprocess`)"
+                )
+            cache = open_overlap_cache(self.cache_path, cfg.data)
+        self.dataset = PretrainDataset(
+            seqs, self.task, cfg.data, cfg.augment.build(), seed=cfg.train.seed, cache=cache
+        )
+
+    def train_dataloader(self) -> DataLoader:
+        assert self.dataset is not None, "setup() first"
+        trainer = self.trainer
+        replicas = trainer.world_size if trainer is not None else 1
+        rank = trainer.global_rank if trainer is not None else 0
+        sampler = EpochSampler(
+            len(self.dataset), True, self.config.train.seed, num_replicas=replicas, rank=rank
+        )
+        workers = self.config.train.num_workers
+        return DataLoader(
+            self.dataset,
+            batch_size=self.config.train.batch_size,
+            sampler=sampler,
+            collate_fn=PretrainCollate(self.task),
+            num_workers=workers,
+            worker_init_fn=seed_worker,
+            persistent_workers=False,
+            pin_memory=torch.cuda.is_available(),
+            drop_last=False,
+        )

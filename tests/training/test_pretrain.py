@@ -1,0 +1,144 @@
+"""End-to-end pre-training on the tiny synthetic set: learning, checkpoints, resume, export."""
+
+from __future__ import annotations
+
+import csv
+
+import pytest
+import torch
+from conftest import TINY
+from typer.testing import CliRunner
+
+from topmos.cli import app
+from topmos.training.config import PretrainConfig
+from topmos.training.datamodule import PretrainCollate, PretrainDataModule
+from topmos.training.export import ExportError, export_encoder, load_encoder, read_export
+from topmos.training.module import PretrainModule
+from topmos.training.pretrain import run_pretrain
+
+
+def test_top_pretraining_learns(tiny_dataset):
+    """A few dozen steps: the loss falls clearly and occupied predictions beat the class prior."""
+    root, cache = tiny_dataset
+    torch.manual_seed(0)
+    cfg = PretrainConfig.build("top", "cpu-small", overrides=TINY)
+    module = PretrainModule(cfg)
+    dm = PretrainDataModule(cfg, module.task, root, cache)
+    dm.setup("fit")
+    ds = dm.dataset
+    batch = PretrainCollate(module.task)([ds[(0, 0)], ds[(3, 0)]])
+    opt = torch.optim.AdamW(module.parameters(), lr=3e-3, weight_decay=1e-4)
+    history = []
+    for _ in range(30):
+        loss, logs = module(batch)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        history.append({k: float(v) for k, v in logs.items()})
+    first, last = history[0], history[-1]
+    assert last["loss"] < 0.7 * first["loss"]
+    assert last["loss_overlap"] < first["loss_overlap"] and last["loss_recon"] < first["loss_recon"]
+    # occupied recall above the class prior (what a prior-proportional guesser gets) ...
+    for key in ("overlap", "recon"):
+        prior = last[f"{key}/frac_occupied"]
+        assert last[f"{key}/acc_occupied"] > prior + 0.2, (key, last)
+    # ... with an IoU a constant "occupied" predictor (IoU = prior) cannot reach
+    assert last["overlap/iou_occupied"] > last["overlap/frac_occupied"] + 0.1
+
+
+@pytest.fixture(scope="module")
+def one_epoch_run(tiny_dataset, tmp_path_factory):
+    root, cache = tiny_dataset
+    out = tmp_path_factory.mktemp("run")
+    cfg = PretrainConfig.build("top", "cpu-small", overrides=[*TINY, "train.epochs=1"])
+    res = run_pretrain(cfg, root, cache, out, accelerator="cpu")
+    return cfg, res, out
+
+
+def test_run_writes_checkpoints_logs_and_config(one_epoch_run):
+    cfg, res, out = one_epoch_run
+    assert res.global_step == 3 and res.epochs_done == 1  # 6 keyframes, batch 2
+    assert (out / "ckpt" / "last.ckpt").is_file() and len(list((out / "ckpt").glob("epoch*"))) == 1
+    assert PretrainConfig.build("top", "cpu-small", out / "config.yaml") == cfg
+    rows = list(csv.DictReader((out / "csv" / "version_0" / "metrics.csv").open()))
+    assert any(r.get("train/loss_step") for r in rows) and any(r.get("samples_per_s") for r in rows)
+    assert any(r.get("train/overlap/acc_occupied_epoch") for r in rows)
+    assert list((out / "tensorboard").glob("events.*"))
+
+
+def test_resume_continues_the_step_count(one_epoch_run, tiny_dataset, tmp_path):
+    cfg, res, out = one_epoch_run
+    root, cache = tiny_dataset
+    import shutil
+
+    run = tmp_path / "run"
+    shutil.copytree(out, run)
+    with pytest.raises(FileExistsError, match="--resume"):
+        run_pretrain(cfg, root, cache, run, accelerator="cpu")
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        run_pretrain(cfg, root, cache, tmp_path / "empty", resume=True, accelerator="cpu")
+    more = cfg.model_copy(update={"train": cfg.train.model_copy(update={"epochs": 2})})
+    res2 = run_pretrain(more, root, cache, run, resume=True, accelerator="cpu")
+    assert res2.global_step == 2 * res.global_step and res2.epochs_done == 2
+    ck = torch.load(run / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert ck["global_step"] == 6 and ck["epoch"] == 1
+    # the scheduler went on from where it stopped (step 6 of 6: cosine end = lr_min)
+    sched = ck["lr_schedulers"][0]
+    assert sched["last_epoch"] == 6
+
+
+def test_export_round_trips_the_encoder(one_epoch_run, tmp_path):
+    _, _, out = one_epoch_run
+    path = export_encoder(out / "ckpt", tmp_path / "encoder.pt")
+    obj = read_export(path)
+    assert obj["format"] == "topmos.encoder" and obj["version"] == 1
+    assert obj["config"]["plan"] == "tiny" and obj["source"]["method"] == "top"
+    assert not any(k.startswith("task.") or k.startswith("decoder") for k in obj["state_dict"])
+    enc = load_encoder(path)
+    ck = torch.load(out / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    module = PretrainModule(ck["hyper_parameters"]["config"])
+    module.load_state_dict(ck["state_dict"])
+    ref = module.encoder.state_dict()
+    got = enc.state_dict()
+    assert set(ref) == set(got) and all(torch.equal(ref[k], got[k]) for k in ref)
+    # same outputs on a random 4D input
+    enc.eval()
+    module.encoder.eval()
+    g = torch.Generator().manual_seed(0)
+    pts = torch.rand(300, 3, generator=g) * 8
+    t = -torch.randint(0, 2, (300,), generator=g)
+    b = torch.zeros(300, dtype=torch.long)
+    with torch.no_grad():
+        torch.testing.assert_close(enc(pts, t, b), module.encoder(pts, t, b))
+
+
+def test_export_errors_name_the_file(tmp_path):
+    with pytest.raises(ExportError, match="no such"):
+        export_encoder(tmp_path / "missing.ckpt", tmp_path / "e.pt")
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a torch file")
+    with pytest.raises(ExportError, match="bad.pt"):
+        load_encoder(bad)
+    torch.save({"state_dict": {}}, tmp_path / "lightning.pt")
+    with pytest.raises(ExportError, match="export-encoder"):
+        load_encoder(tmp_path / "lightning.pt")
+    torch.save({"format": "topmos.encoder", "version": 99, "config": {}, "state_dict": {}}, bad)
+    with pytest.raises(ExportError, match="newer"):
+        load_encoder(bad)
+
+
+def test_cli_pretrain_and_export(tiny_dataset, tmp_path):
+    root, cache = tiny_dataset
+    runner = CliRunner()
+    args = ["pretrain", str(root), "--cache", str(cache), "--out", str(tmp_path / "r")]
+    args += ["--profile", "cpu-small", "--accelerator", "cpu"]
+    for s in [*TINY, "train.max_steps=1"]:
+        args += ["--set", s]
+    r = runner.invoke(app, args)
+    assert r.exit_code == 0, r.output
+    assert "global batch 2" in r.output and "1 steps" in r.output
+    r = runner.invoke(app, ["export-encoder", str(tmp_path / "r" / "ckpt"), str(tmp_path / "e.pt")])
+    assert r.exit_code == 0, r.output
+    assert load_encoder(tmp_path / "e.pt").config.plan == "tiny"
+    r = runner.invoke(app, args)  # same run folder again, without --resume
+    assert r.exit_code == 1 and "--resume" in r.output
