@@ -1,7 +1,6 @@
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from topmos.models.bev import BEVNeck, bilinear_lookup, splat_bev
 
@@ -18,18 +17,35 @@ def test_splat_mean_and_count():
     assert bev[0, :2].abs().sum() == 5.0 and bev[1, 2].sum() == torch.log(torch.tensor(2.0))
 
 
-def test_bilinear_matches_grid_sample():
+def _bilinear_reference(bev, x, y, b, lower, cell):
+    """Explicit 4-corner interpolation with cell centres at lower + (i + 0.5) cell, 0 outside."""
+    _, _, ny, nx = bev.shape
+    fx, fy = (x - lower[0]) / cell - 0.5, (y - lower[1]) / cell - 0.5
+    x0, y0 = int(np.floor(fx)), int(np.floor(fy))
+    out = np.zeros(bev.shape[1])
+    for cx, cy in ((x0, y0), (x0 + 1, y0), (x0, y0 + 1), (x0 + 1, y0 + 1)):
+        w = (1 - abs(fx - cx)) * (1 - abs(fy - cy))
+        if 0 <= cx < nx and 0 <= cy < ny:
+            out += w * bev[b, :, cy, cx]
+    return out
+
+
+def test_bilinear_matches_explicit_interpolation():
     rng = np.random.default_rng(0)
-    bev = torch.tensor(rng.normal(size=(2, 3, 5, 7)))
+    bev = torch.tensor(rng.normal(size=(3, 4, 5, 7)))
     lower, cell = (-3.5, -2.5), 1.0
-    xy = torch.tensor(rng.uniform(-4.5, 4.5, size=(40, 2)))
-    batch = torch.tensor(rng.integers(0, 2, size=40))
-    got = bilinear_lookup(bev, xy, batch, lower, cell)
-    g = torch.stack([(xy[:, 0] - lower[0]) / 7.0 * 2 - 1, (xy[:, 1] - lower[1]) / 5.0 * 2 - 1], 1)
-    for b in range(2):
-        m = batch == b
-        ref = F.grid_sample(bev[b : b + 1], g[m][None, None], align_corners=False)
-        torch.testing.assert_close(got[m], ref[0, :, 0].T)
+    xy = torch.tensor(rng.uniform(-4.5, 4.5, size=(60, 2)))
+    batch = torch.tensor(rng.integers(0, 3, size=60))  # unsorted, uneven counts
+    got = bilinear_lookup(bev, xy, batch, lower, cell).numpy()
+    for i in range(60):
+        ref = _bilinear_reference(bev.numpy(), *xy[i].tolist(), int(batch[i]), lower, cell)
+        np.testing.assert_allclose(got[i], ref, atol=1e-12)
+    # gradients reach both the map and the query positions (UnO's learned offsets)
+    bev.requires_grad_(True)
+    xy.requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda m, p: bilinear_lookup(m, p, batch, lower, cell), (bev, xy), atol=1e-6
+    )
 
 
 def test_neck_shapes_and_gradient():

@@ -16,6 +16,7 @@ Layout: ``(B, C, Y, X)``; BEV cell ``(iy, ix)`` covers
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from torch import nn
 
 
@@ -100,21 +101,31 @@ def bilinear_lookup(
 ) -> torch.Tensor:
     """Bilinear read of a BEV map at metric positions (cell centres as samples, zero outside).
 
-    bev: (B, C, Y, X); xy: (Q, 2) metres; batch: (Q,) int64 sample of each query.
-    Returns (Q, C). Differentiable w.r.t. both ``bev`` and ``xy``.
+    bev: (B, C, Y, X); xy: (Q, 2) metres; batch: (Q,) int64 sample of each query (any order).
+    Returns (Q, C). Differentiable w.r.t. both ``bev`` and ``xy``. Uses ``grid_sample`` on the
+    queries grouped per sample (its backward keeps no per-corner (Q, C) copies, which matters for
+    the millions of UnO queries of a batch).
     """
     b, c, ny, nx = bev.shape
-    # continuous index with cell centres at integers
-    fx = (xy[:, 0] - lower_xy[0]) / cell - 0.5
-    fy = (xy[:, 1] - lower_xy[1]) / cell - 0.5
-    x0, y0 = torch.floor(fx), torch.floor(fy)
-    wx1, wy1 = fx - x0, fy - y0
-    flat = bev.permute(0, 2, 3, 1).reshape(-1, c)
-    out = bev.new_zeros(len(xy), c)
-    for dx, dy in ((0, 0), (1, 0), (0, 1), (1, 1)):
-        cx, cy = (x0 + dx).long(), (y0 + dy).long()
-        w = (wx1 if dx else 1 - wx1) * (wy1 if dy else 1 - wy1)
-        ok = (cx >= 0) & (cx < nx) & (cy >= 0) & (cy < ny)
-        idx = (batch.long() * ny + cy.clamp(0, ny - 1)) * nx + cx.clamp(0, nx - 1)
-        out = out + flat[idx] * (w * ok.to(w.dtype))[:, None]
-    return out
+    q = len(xy)
+    if q == 0:
+        return bev.new_zeros(0, c)
+    batch = batch.long()
+    # normalised coordinates, align_corners=False: -1 / +1 are the outer cell edges
+    g = torch.stack(
+        [
+            (xy[:, 0] - lower_xy[0]) / (nx * cell) * 2.0 - 1.0,
+            (xy[:, 1] - lower_xy[1]) / (ny * cell) * 2.0 - 1.0,
+        ],
+        dim=1,
+    ).to(bev.dtype)
+    order = torch.argsort(batch, stable=True)
+    sb = batch[order]
+    counts = torch.bincount(sb, minlength=b)
+    starts = torch.cumsum(counts, 0) - counts
+    slot = torch.arange(q, device=xy.device) - starts[sb]
+    padded = g.new_zeros(b, int(counts.max()), 2)
+    padded = padded.index_put((sb, slot), g[order])
+    out = F.grid_sample(bev, padded[:, None], mode="bilinear", align_corners=False)  # (B,C,1,Qm)
+    vals = out[:, :, 0].permute(0, 2, 1)[sb, slot]  # (Q, C) in sorted order
+    return vals.new_empty(q, c).index_put((order,), vals)
