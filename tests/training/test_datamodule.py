@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-from conftest import TINY
+from pretrain_data import TINY
 
 from topmos.training.config import PretrainConfig
 from topmos.training.datamodule import EpochSampler, PretrainCollate, PretrainDataModule

@@ -9,7 +9,7 @@ import sys
 
 import pytest
 import torch
-from conftest import TINY
+from pretrain_data import TINY
 
 
 @pytest.mark.skipif(shutil.which("topmos") is None, reason="the topmos console script is needed")

@@ -6,7 +6,7 @@ import csv
 
 import pytest
 import torch
-from conftest import TINY
+from pretrain_data import TINY
 from typer.testing import CliRunner
 
 from topmos.cli import app
