@@ -64,3 +64,19 @@ def _one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def test_context_stage_widens_the_receptive_field():
+    torch.manual_seed(0)
+    shape = (24, 20)
+    f = torch.randn(1, 4)
+    xy = torch.tensor([[2.5, 2.5]])  # one point in cell (2, 2)
+    b = torch.zeros(1, dtype=torch.long)
+    for levels, reach in ((0, False), (3, True)):
+        neck = BEVNeck(4, 3, (0.0, 0.0), 1.0, shape, hidden=8, n_layers=2, context_levels=levels)
+        neck.eval()  # BN with running stats: a change at the point is the only signal
+        x = f.clone().requires_grad_(True)
+        out = neck(x, xy, b, 1)
+        assert out.shape == (1, 3, *shape)
+        out[0, :, 20, 17].sum().backward()  # a cell 15+ cells away from the point
+        assert (x.grad.abs().sum() > 0) == reach

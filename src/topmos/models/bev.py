@@ -54,11 +54,51 @@ def splat_bev(
     return out.view(batch_size, ny, nx, c + 1).permute(0, 3, 1, 2).contiguous()
 
 
+def _conv_bn_relu(cin: int, cout: int, stride: int = 1) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(cin, cout, 3, stride=stride, padding=1, bias=False),
+        nn.BatchNorm2d(cout),
+        nn.ReLU(inplace=True),
+    )
+
+
+class _ContextUNet(nn.Module):
+    """Residual multi-scale context: ``levels`` stride-2 stages down, bilinear up, skip sums.
+
+    Widens the receptive field of the BEV neck (3x3 convs at 0.2 m see +-1 m after 5 layers) so
+    that empty cells far from any point get context. (B, C, Y, X) -> (B, C, Y, X); any Y, X.
+    """
+
+    def __init__(self, channels: int, levels: int):
+        super().__init__()
+        self.down = nn.ModuleList(
+            [
+                nn.Sequential(
+                    _conv_bn_relu(channels, channels, 2), _conv_bn_relu(channels, channels)
+                )
+                for _ in range(levels)
+            ]
+        )
+        self.fuse = nn.ModuleList([_conv_bn_relu(channels, channels) for _ in range(levels)])
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        skips = [x]
+        for down in self.down:
+            skips.append(down(skips[-1]))
+        y = skips[-1]
+        for lvl in range(len(self.down) - 1, -1, -1):
+            up = F.interpolate(y, size=skips[lvl].shape[-2:], mode="bilinear", align_corners=False)
+            y = self.fuse[lvl](up + skips[lvl])
+        return y
+
+
 class BEVNeck(nn.Module):
-    """Splat, a 1x1 projection, then ``n_layers`` 3x3 convs (BN + ReLU on all but the last).
+    """Splat, a 1x1 projection, an optional multi-scale context stage, then ``n_layers`` 3x3
+    convs (BN + ReLU on all but the last).
 
     ``in_dim``: point-feature width; ``out_dim``: output channels; ``hidden``: width of the 3x3
-    stack. ``forward(features, xy, batch, batch_size) -> (B, out_dim, Y, X)``.
+    stack; ``context_levels``: stride-2 levels of the context stage (0: none, the TOP ports'
+    plain stack). ``forward(features, xy, batch, batch_size) -> (B, out_dim, Y, X)``.
     """
 
     def __init__(
@@ -70,14 +110,19 @@ class BEVNeck(nn.Module):
         shape_yx: tuple[int, int],
         hidden: int = 128,
         n_layers: int = 5,
+        context_levels: int = 0,
     ):
         super().__init__()
         if n_layers < 1:
             raise ValueError(f"BEVNeck: n_layers must be >= 1, got {n_layers}")
+        if context_levels < 0:
+            raise ValueError(f"BEVNeck: context_levels must be >= 0, got {context_levels}")
         self.lower_xy = (float(lower_xy[0]), float(lower_xy[1]))
         self.cell = float(cell)
         self.shape_yx = (int(shape_yx[0]), int(shape_yx[1]))
         layers: list[nn.Module] = [nn.Conv2d(in_dim + 1, hidden, 1)]
+        if context_levels:
+            layers.append(_ContextUNet(hidden, context_levels))
         for i in range(n_layers):
             last = i == n_layers - 1
             layers.append(nn.Conv2d(hidden, out_dim if last else hidden, 3, padding=1, bias=last))

@@ -54,6 +54,9 @@ class Occ4DConfig(PretextConfig):
     rays_per_sweep: int = Field(1000, ge=1)
     head_channels: int | None = Field(None, ge=1)  # width of the 3x3 stack (None: T * Z, as TOP)
     head_layers: int = Field(5, ge=1)
+    # stride-2 levels of a multi-scale context stage before the 3x3 stack (0 = TOP's plain stack;
+    # the original 4DOcc had a multi-scale 2D encoder, 5 plain layers at 0.2 m see only +-1 m)
+    context_levels: int = Field(0, ge=0)
     # render this many rays at a time under checkpointing (saves the (rays x cells) activations,
     # costs one density-sized gradient buffer per chunk); None: all rays at once
     chunk_rays: int | None = Field(None, ge=1)
@@ -101,6 +104,7 @@ class Occ4DTask(PretextTask):
             shape_yx=(y, x),
             hidden=cfg.head_channels or out,
             n_layers=cfg.head_layers,
+            context_levels=cfg.context_levels,
         )
 
     def make_targets(

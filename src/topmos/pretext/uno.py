@@ -59,6 +59,7 @@ class UnoConfig(PretextConfig):
     epsilon: float = Field(0.1, gt=0)  # m, occupied buffer behind each return
     bev_channels: int = Field(128, ge=1)
     neck_layers: int = Field(5, ge=1)
+    context_levels: int = Field(0, ge=0)  # multi-scale context stage in the neck (0 = TOP's)
     hidden: int = Field(16, ge=1)  # decoder width (TOP: 16)
     n_offsets: int = Field(1, ge=0)  # learned offsets for a second lookup (TOP: 1; 0 disables)
     pos_dim: int = Field(64, ge=8, multiple_of=8)  # width of the (x, y, z, t) encoding
@@ -177,6 +178,7 @@ class UnoTask(PretextTask):
             shape_yx=(ny, nx),
             hidden=cfg.bev_channels,
             n_layers=cfg.neck_layers,
+            context_levels=cfg.context_levels,
         )
         self.decoder = UnoDecoder(
             cfg.bev_channels,
