@@ -1,0 +1,162 @@
+"""Settings of a few-shot MOS fine-tuning run (paper Sec. 5 and appendix D).
+
+Built, lowest priority first, from a **profile** (``paper`` or ``cpu-small``), an optional YAML
+file and dotted ``--set key=value`` overrides, like the pre-training config.
+
+``paper`` (appendix D): Adam, lr 1e-4 multiplied by 0.99 after every *epoch* (see
+``lr_decay_unit`` below), batch 4 (the paper uses 8 for the 50 % subset, set it with
+``--set train.batch_size=8``), 400 epochs, the paper's encoder, 6 input scans.
+
+``cpu-small``: the tiny channel plan, a few epochs and batch 2, for laptops and the demo.
+
+On the learning-rate decay unit: the paper says the rate decreases "by a factor of 0.99 after each
+iteration". Taken per optimiser step, 1e-4 * 0.99^k falls below 1e-8 after ~920 steps, i.e. after
+2-4 of the paper's 400+ epochs on a 5 % nuScenes subset (~1.4k keyframes / batch 4 = 350 steps per
+epoch), and training would stop moving long before convergence. Per epoch, 0.99^400 = 0.018 gives
+a conventional step decay over the paper's schedule. topmos therefore defaults to
+``lr_decay_unit: epoch``; ``step`` reproduces the literal reading.
+"""
+
+from __future__ import annotations
+
+import copy
+from pathlib import Path
+from typing import Any, Literal
+
+import yaml
+from pydantic import Field, ValidationError, field_validator
+
+from topmos.config import Config, ConfigError, apply_override
+from topmos.models.encoder import EncoderConfig
+from topmos.models.mos_head import MOSHeadConfig
+from topmos.training.config import AugmentSettings, DataSettings, TrainSettings, deep_merge
+
+FINETUNE_PROFILES = ("paper", "cpu-small")
+#: the subset sizes of the paper's few-shot tables (any fraction in (0, 1] is accepted)
+PAPER_FRACTIONS = (0.05, 0.1, 0.2, 0.5, 1.0)
+#: metrics used for checkpoint selection (a separate best checkpoint for each)
+SELECTION_METRICS = ("recall_obj", "iou_wo")
+
+
+class FewShotSettings(Config):
+    """Which training sequences are labelled, and the validation set for model selection.
+
+    The training split is shuffled with ``seed``; the first ``val_fraction`` of its sequences (at
+    least 1) form the validation set, and ``fraction`` of the remaining sequences (at least 1,
+    rounded to the nearest count) form the labelled subset. So the two are disjoint and
+    ``fraction: 1.0`` trains on every training sequence that is not used for validation.
+    ``val_split`` instead takes the validation sequences from another split of the dataset.
+    """
+
+    fraction: float = Field(0.1, gt=0.0, le=1.0)
+    seed: int = 0
+    val_fraction: float = Field(0.1, gt=0.0, lt=1.0)
+    val_split: str | None = None
+    val_max_scans: int | None = Field(None, ge=1)  # seeded subset of validation scans (speed)
+    test_split: str | None = None  # None: the dataset's labelled "test", else "val" split
+    test_max_scans: int | None = Field(None, ge=1)  # seeded subset of test scans (smoke runs)
+
+
+class FinetuneOptim(Config):
+    """Adam with a step decay ``lr = lr * lr_decay ** n`` (n = epochs or steps done)."""
+
+    lr: float = Field(1e-4, gt=0.0)
+    lr_decay: float = Field(0.99, gt=0.0, le=1.0)
+    lr_decay_unit: Literal["epoch", "step"] = "epoch"
+    weight_decay: float = Field(0.0, ge=0.0)
+    betas: tuple[float, float] = (0.9, 0.999)
+    gradient_clip: float | None = Field(None, gt=0.0)
+
+
+class LossSettings(Config):
+    """Binary cross-entropy over labelled points; ``pos_weight`` scales the moving class."""
+
+    pos_weight: float | None = Field(None, gt=0.0)
+    threshold: float = Field(0.5, gt=0.0, lt=1.0)  # predicted moving when sigmoid > threshold
+
+
+class FinetuneConfig(Config):
+    """Everything a fine-tuning run needs besides the data path and the init checkpoint."""
+
+    profile: Literal["paper", "cpu-small"] = "paper"
+    model: EncoderConfig = EncoderConfig()
+    head: MOSHeadConfig = MOSHeadConfig()
+    data: DataSettings = DataSettings(n_past=0, n_future=0, full_window=False)
+    fewshot: FewShotSettings = FewShotSettings()
+    augment: AugmentSettings = AugmentSettings()
+    optim: FinetuneOptim = FinetuneOptim()
+    loss: LossSettings = LossSettings()
+    train: TrainSettings = TrainSettings(epochs=400, batch_size=4)
+    val_every_n_epochs: int = Field(1, ge=1)
+
+    @field_validator("data")
+    @classmethod
+    def _no_targets(cls, v: DataSettings) -> DataSettings:
+        # MOS needs no adjacent target scans; asking for them would only slow loading down
+        if v.n_past or v.n_future:
+            raise ValueError("fine-tuning uses no adjacent scans: data.n_past/n_future must be 0")
+        return v
+
+    @classmethod
+    def build(
+        cls,
+        profile: str = "paper",
+        path: str | Path | None = None,
+        overrides: list[str] | None = None,
+    ) -> FinetuneConfig:
+        """Profile defaults, then the YAML file ``path``, then dotted ``overrides``."""
+        data = finetune_profile_defaults(profile)
+        where = ""
+        if path is not None:
+            path = Path(path)
+            where = f"{path}: "
+            if not path.is_file():
+                raise ConfigError(f"{path}: config file not found")
+            try:
+                loaded = yaml.safe_load(path.read_text())
+            except yaml.YAMLError as exc:
+                raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+            if loaded is not None and not isinstance(loaded, dict):
+                raise ConfigError(f"{path}: top level must be a mapping")
+            if loaded and "profile" in loaded and loaded["profile"] != profile:
+                raise ConfigError(
+                    f"{path}: profile is {loaded['profile']!r} but the command asked for "
+                    f"{profile!r}; pass it on the command line instead"
+                )
+            deep_merge(data, loaded or {})
+        for item in overrides or []:
+            apply_override(data, item)
+        try:
+            return cls.model_validate(data)
+        except ValidationError as exc:
+            raise ConfigError(f"{where}invalid fine-tuning config:\n{exc}") from exc
+
+
+def finetune_profile_defaults(profile: str) -> dict[str, Any]:
+    """The config mapping of ``profile`` (before any file or override)."""
+    if profile not in FINETUNE_PROFILES:
+        raise ConfigError(f"unknown profile {profile!r}; available: {', '.join(FINETUNE_PROFILES)}")
+    data: dict[str, Any] = {
+        "profile": profile,
+        "data": {"n_past": 0, "n_future": 0, "full_window": False},
+        "train": {"epochs": 400, "batch_size": 4},
+    }
+    if profile == "cpu-small":
+        deep_merge(
+            data,
+            {
+                "model": {"plan": "tiny"},
+                "fewshot": {"val_max_scans": 16},
+                # one torch thread: the tiny plan's small matrix products lose far more to OpenMP
+                # synchronisation than they gain from a second thread (45x slower measured on a
+                # busy 2-core machine); the data-loader worker uses the other core
+                "train": {
+                    "epochs": 8,
+                    "batch_size": 2,
+                    "num_workers": 1,
+                    "log_every_n_steps": 2,
+                    "cpu_threads": 1,
+                },
+            },
+        )
+    return copy.deepcopy(data)
