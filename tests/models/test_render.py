@@ -84,11 +84,13 @@ def test_cell_size_units_and_volume_choice():
 def test_invalid_rays():
     grid = BoxGrid((0.0, 0.0, 0.0), (2.0, 2.0, 2.0), 1.0)
     sigma = torch.zeros((1, *grid.shape_zyx))
-    o = torch.tensor([[5.0, 5.0, 5.0], [1.0, 1.0, 1.0], [-3.0, 1.0, 1.0]])
-    e = torch.tensor([[6.0, 5.0, 5.0], [1.0, 1.0, 1.0], [-2.0, 1.0, 1.0]])
+    nan = float("nan")
+    o = torch.tensor([[5.0, 5.0, 5.0], [1.0, 1.0, 1.0], [-3.0, 1.0, 1.0], [nan, 1, 1], [1, 1, 1]])
+    e = torch.tensor([[6.0, 5.0, 5.0], [1.0, 1.0, 1.0], [-2.0, 1.0, 1.0], [1, 1, 1], [1.5, 1, 1]])
     r = render_depth(sigma, o, e, grid)
-    # misses the grid; zero length; return before the grid entry
-    assert r.valid.tolist() == [False, False, False]
+    # misses the grid; zero length; return before the grid entry; NaN; a valid ray
+    assert r.valid.tolist() == [False, False, False, False, True]
+    assert torch.isfinite(r.depth).all() and r.depth[:4].abs().sum() == 0
     with pytest.raises(ValueError, match="sigma must be"):
         render_depth(torch.zeros(1, 2, 2, 3), o, e, grid)
 

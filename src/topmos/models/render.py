@@ -95,6 +95,11 @@ def traverse(origin: torch.Tensor, end: torch.Tensor, grid: BoxGrid) -> RaySegme
     valid = ok & (t_out > t_in) & (dist > t_in)
     t_in = torch.where(valid, t_in, torch.zeros_like(t_in))
     t_out = torch.where(valid, t_out, torch.zeros_like(t_out))
+    # invalid rays (possibly NaN) become zero-length rays at cell 0 so every index stays in range
+    o = torch.where(valid[:, None], o, torch.zeros_like(o))
+    v = torch.where(valid[:, None], v, torch.zeros_like(v))
+    moving = v != 0
+    safe_v = torch.where(moving, v, torch.ones_like(v))
 
     # face crossings: along axis a the planes between the entry and exit coordinates are met at
     # t_first + j / |v_a|; planes past the exit give t > t_out and are clamped to it below, which
