@@ -72,7 +72,10 @@ def plot_query_targets(
             ax.set_title(f"zoom {2 * zoom_half:g} m around ({cx:.1f}, {cy:.1f})")
         else:
             ax.set_title(f"{len(queries)} queries, {occ.mean() * 100:.0f}% occupied")
-            ax.legend(loc="upper right", markerscale=3, fontsize=8)
+            leg = ax.legend(loc="upper right", fontsize=8)
+            for h in leg.legend_handles:  # readable dots for the tiny scatter markers
+                if hasattr(h, "set_sizes"):
+                    h.set_sizes([20])
     fig.suptitle(title)
     return _save(fig, path)
 
