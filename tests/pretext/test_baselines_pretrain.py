@@ -1,4 +1,5 @@
-"""The baselines through the common pre-training path: encoder + task on simulated samples."""
+"""The baselines through the common pre-training path (encoder + task on simulated samples), then
+the encoder export into the MOS network."""
 
 import numpy as np
 import pytest
@@ -7,9 +8,12 @@ from baseline_scene import one_torch_thread  # noqa: F401
 
 from topmos.data.scan import InMemorySequence
 from topmos.data.simulator import simulate_keyframes
+from topmos.models.mos_head import MOSNet
 from topmos.training.config import PretrainConfig
 from topmos.training.datamodule import PretrainCollate, PretrainDataset
+from topmos.training.export import export_encoder, read_export
 from topmos.training.module import PretrainModule
+from topmos.training.mos_module import init_encoder
 
 TINY = [
     "data.n_input=2",
@@ -47,7 +51,7 @@ def sequence():
 
 
 @pytest.mark.parametrize("method", ["also", "occ4d", "uno"])
-def test_profiles_and_training_steps_lower_the_loss(method, sequence):
+def test_profiles_and_training_steps_lower_the_loss(method, sequence, tmp_path):
     cfg = PretrainConfig.build(method=method, profile="cpu-small", overrides=TINY + SMALL[method])
     assert cfg.data.n_past == 0  # no baseline needs the past adjacent scans as targets
     assert cfg.optim.lr_start == 1e-4  # cpu-small's lr; the paper profile keeps the schedule
@@ -69,3 +73,27 @@ def test_profiles_and_training_steps_lower_the_loss(method, sequence):
     assert np.mean(losses[-2:]) < losses[0]
     # the encoder receives gradient from the method's loss (not only the decoder learns)
     assert module.encoder.final.weight.grad.abs().sum() > 0
+
+    # export: only the encoder leaves (the BEV neck / decoder is dropped), and it initialises the
+    # MOS network, which then trains
+    ckpt = tmp_path / "last.ckpt"
+    torch.save(
+        {
+            "state_dict": module.state_dict(),
+            "hyper_parameters": dict(module.hparams),
+            "global_step": 8,
+            "epoch": 0,
+        },
+        ckpt,
+    )
+    exp = read_export(export_encoder(ckpt, tmp_path / "enc.pt"))
+    assert exp["source"]["method"] == method
+    assert set(exp["state_dict"]) == set(module.encoder.state_dict())
+    net = MOSNet(cfg.model)
+    assert init_encoder(net.encoder, tmp_path / "enc.pt") == "encoder export"
+    for k, v in module.encoder.state_dict().items():
+        torch.testing.assert_close(net.encoder.state_dict()[k], v)
+    logits = net(batch["points"], batch["time_index"], batch["batch_index"], batch["current_index"])
+    assert logits.shape == (int(batch["n_current"].sum()),) and torch.isfinite(logits).all()
+    logits.sum().backward()
+    assert net.encoder.final.weight.grad.abs().sum() > 0
