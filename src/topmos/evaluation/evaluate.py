@@ -22,7 +22,7 @@ import os
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import numpy as np
 import torch
@@ -38,6 +38,12 @@ from topmos.training.mos_module import load_mos_checkpoint, update_metrics
 
 #: splits tried, in order, when no test split is named (nuScenes / KITTI: "val"; synthetic: "test")
 TEST_SPLIT_ORDER = ("test", "val", "valid", "mini_val")
+
+
+class ScanWriter(Protocol):
+    """Receives the full-scan int8 state (1 / 0 / -1) of every evaluated scan."""
+
+    def write(self, sequence: str, index: int, pred: np.ndarray) -> Path: ...
 
 
 @dataclass
@@ -130,7 +136,7 @@ def evaluate_model(
     num_workers: int = 0,
     device: torch.device | str = "cpu",
     keyframes: list[tuple[int, int]] | None = None,
-    writer: PredictionWriter | None = None,
+    writer: ScanWriter | None = None,
     keep: set[tuple[str, int]] | None = None,
     progress: bool = True,
     description: str = "evaluate",
@@ -375,7 +381,7 @@ def predict_folder(
         batch_size=batch_size,
         num_workers=num_workers,
         device=resolve_device(device),
-        writer=_NextToInput(),  # type: ignore[arg-type]
+        writer=_NextToInput(),
         progress=progress,
         description="predict",
         console=console,

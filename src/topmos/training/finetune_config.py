@@ -7,7 +7,9 @@ file and dotted ``--set key=value`` overrides, like the pre-training config.
 ``lr_decay_unit`` below), batch 4 (the paper uses 8 for the 50 % subset, set it with
 ``--set train.batch_size=8``), 400 epochs, the paper's encoder, 6 input scans.
 
-``cpu-small``: the tiny channel plan, a few epochs and batch 2, for laptops and the demo.
+``cpu-small``: the tiny channel plan, a few epochs, batch 2 and a 10x larger learning rate
+(1e-3, as the pre-training ``cpu-small`` profile: the paper's 1e-4 is tuned for 400+ epochs, and
+a few hundred steps at 1e-4 barely move the head), for laptops and the demo.
 
 On the learning-rate decay unit: the paper says the rate decreases "by a factor of 0.99 after each
 iteration". Taken per optimiser step, 1e-4 * 0.99^k falls below 1e-8 after ~920 steps, i.e. after
@@ -147,6 +149,7 @@ def finetune_profile_defaults(profile: str) -> dict[str, Any]:
             {
                 "model": {"plan": "tiny"},
                 "fewshot": {"val_max_scans": 16},
+                "optim": {"lr": 1e-3},
                 # one torch thread: the tiny plan's small matrix products lose far more to OpenMP
                 # synchronisation than they gain from a second thread (45x slower measured on a
                 # busy 2-core machine); the data-loader worker uses the other core
