@@ -142,3 +142,13 @@ def test_cli_pretrain_and_export(tiny_dataset, tmp_path):
     assert load_encoder(tmp_path / "e.pt").config.plan == "tiny"
     r = runner.invoke(app, args)  # same run folder again, without --resume
     assert r.exit_code == 1 and "--resume" in r.output
+
+
+def test_gradient_accumulation_counts_optimiser_steps(tiny_dataset, tmp_path, capsys):
+    root, cache = tiny_dataset
+    over = [*TINY, "train.epochs=1", "train.accumulate_grad_batches=2"]
+    cfg = PretrainConfig.build("top", "cpu-small", overrides=over)
+    res = run_pretrain(cfg, root, cache, tmp_path / "acc", accelerator="cpu")
+    assert res.global_step == 2  # 3 batches of 2, one optimiser step per 2 batches (last: 1)
+    out = capsys.readouterr().out
+    assert "global batch 4" in out and "2 optimiser steps per epoch" in out

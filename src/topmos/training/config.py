@@ -193,19 +193,22 @@ def profile_defaults(method: str, profile: str) -> dict[str, Any]:
         "train": {"epochs": sched.epochs, "batch_size": sched.batch_size},
     }
     if profile == "cpu-small":
-        # tiny network, short schedule, a few keyframes; a 10x larger lr so that a few hundred
-        # steps visibly learn (the paper's 5e-5 is tuned for ~170k steps)
+        # tiny network, short schedule, a few keyframes; a 60x larger lr so that a few dozen
+        # steps visibly learn (the paper's 5e-5 is tuned for ~170k steps of a wider network)
         deep_merge(
             data,
             {
                 "model": {"plan": "tiny"},
                 "data": {"max_samples": 16},
-                "optim": {"lr_start": 1e-4, "lr_max": 1e-3, "warmup_fraction": 0.05},
+                "optim": {"lr_start": 3e-4, "lr_max": 3e-3, "warmup_fraction": 0.05},
                 "train": {
-                    "epochs": 3,
+                    "epochs": 5,
                     "batch_size": 2,
                     "num_workers": 1,
                     "log_every_n_steps": 2,
+                    # one torch thread: on a busy 2-core machine the patched spconv CPU path ran
+                    # a tiny-plan step 25x slower with 2 threads than with 1 (measured here)
+                    "cpu_threads": 1,
                 },
             },
         )
