@@ -200,7 +200,7 @@ def profile_defaults(method: str, profile: str) -> dict[str, Any]:
             {
                 "model": {"plan": "tiny"},
                 "data": {"max_samples": 16},
-                "optim": {"lr_start": 3e-4, "lr_max": 3e-3, "warmup_fraction": 0.05},
+                "optim": {"lr_start": 1e-4, "lr_max": 3e-3, "warmup_fraction": 0.05},
                 "train": {
                     "epochs": 5,
                     "batch_size": 2,
