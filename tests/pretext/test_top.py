@@ -241,3 +241,15 @@ def test_cache_from_other_settings_is_an_error(sample_and_entry):
         task().make_targets(sample, Augmentation.identity(), np.random.default_rng(0), bad)
     with pytest.raises(ValueError, match="no overlap cache entry"):
         task().make_targets(sample, Augmentation.identity(), np.random.default_rng(0), None)
+
+
+def test_cache_entry_for_another_crop_is_an_error(sample_and_entry):
+    from types import SimpleNamespace
+
+    sample, entry = sample_and_entry
+    obj = SimpleNamespace(**entry, stats={"n_current": sample.n_current + 7})
+    with pytest.raises(ValueError, match="current points"):
+        task().make_targets(sample, Augmentation.identity(), np.random.default_rng(0), obj)
+    obj = SimpleNamespace(**entry, offsets=np.array([-2, -1, 1, 3]), stats={})
+    with pytest.raises(ValueError, match="offsets"):
+        task().make_targets(sample, Augmentation.identity(), np.random.default_rng(0), obj)

@@ -77,6 +77,9 @@ def test_resume_continues_the_step_count(one_epoch_run, tiny_dataset, tmp_path):
         run_pretrain(cfg, root, cache, run, accelerator="cpu")
     with pytest.raises(FileNotFoundError, match="nothing to resume"):
         run_pretrain(cfg, root, cache, tmp_path / "empty", resume=True, accelerator="cpu")
+    uno = PretrainConfig.build("uno", "cpu-small", overrides=["model.engine=torch"])
+    with pytest.raises(ValueError, match="cannot resume"):
+        run_pretrain(uno, root, None, run, resume=True, accelerator="cpu")
     more = cfg.model_copy(update={"train": cfg.train.model_copy(update={"epochs": 2})})
     res2 = run_pretrain(more, root, cache, run, resume=True, accelerator="cpu")
     assert res2.global_step == 2 * res.global_step and res2.epochs_done == 2
@@ -152,3 +155,22 @@ def test_gradient_accumulation_counts_optimiser_steps(tiny_dataset, tmp_path, ca
     assert res.global_step == 2  # 3 batches of 2, one optimiser step per 2 batches (last: 1)
     out = capsys.readouterr().out
     assert "global batch 4" in out and "2 optimiser steps per epoch" in out
+
+
+def test_same_seed_same_weights(tiny_dataset, tmp_path):
+    root, cache = tiny_dataset
+    cfg = PretrainConfig.build("top", "cpu-small", overrides=[*TINY, "train.max_steps=2"])
+    states = []
+    for name in ("a", "b"):
+        run_pretrain(cfg, root, cache, tmp_path / name, accelerator="cpu")
+        ck = torch.load(
+            tmp_path / name / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False
+        )
+        states.append(ck["state_dict"])
+    assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
+    other = PretrainConfig.build(
+        "top", "cpu-small", overrides=[*TINY, "train.max_steps=2", "train.seed=1"]
+    )
+    run_pretrain(other, root, cache, tmp_path / "c", accelerator="cpu")
+    ck = torch.load(tmp_path / "c" / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    assert not all(torch.equal(states[0][k], ck["state_dict"][k]) for k in states[0])

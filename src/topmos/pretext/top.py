@@ -147,6 +147,14 @@ class TOPTask(PretextTask):
                     "(run `topmos preprocess` and pass --cache)"
                 )
             ov = overlap_arrays(cache_entry)
+            stats = getattr(cache_entry, "stats", None) or {}
+            if "n_current" in stats and int(stats["n_current"]) != len(pts):
+                raise ValueError(
+                    f"TOP: overlap cache entry of {sample.sequence}/{sample.index} was computed "
+                    f"on {stats['n_current']} current points but the sample has {len(pts)}: the "
+                    "cache was built with other sample-builder settings (crop, min_range); "
+                    "rebuild it with the run's data settings"
+                )
             if len(ov["beam_index"]) and int(ov["beam_index"].max()) >= len(pts):
                 raise ValueError(
                     f"TOP: overlap cache entry of {sample.sequence}/{sample.index} refers to beam "

@@ -118,6 +118,16 @@ def run_pretrain(
                 f"{run_dir}: nothing to resume (no {CKPT_DIR}/{LAST}); start without --resume"
             )
         ckpt_path = existing
+        saved = run_dir / "config.yaml"
+        if saved.is_file():
+            import yaml
+
+            before = (yaml.safe_load(saved.read_text()) or {}).get("method")
+            if before is not None and before != config.method:
+                raise ValueError(
+                    f"{saved}: this run pre-trains {before!r}, cannot resume it as "
+                    f"{config.method!r}"
+                )
     elif existing is not None or any((run_dir / CKPT_DIR).glob("*.ckpt")):
         raise FileExistsError(
             f"{run_dir}: already holds checkpoints; pass --resume to continue or choose another --out"
