@@ -132,7 +132,6 @@ def run_pretrain(
         raise FileExistsError(
             f"{run_dir}: already holds checkpoints; pass --resume to continue or choose another --out"
         )
-    run_dir.mkdir(parents=True, exist_ok=True)
 
     tcfg = config.train
     acc = resolve_accelerator(accelerator)
@@ -149,6 +148,7 @@ def run_pretrain(
     )
     datamodule.setup("fit")
     n_items = len(datamodule.dataset)
+    run_dir.mkdir(parents=True, exist_ok=True)  # only once the data and the cache opened
 
     if world > 1:
         from lightning.pytorch.strategies import DDPStrategy
