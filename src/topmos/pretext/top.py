@@ -286,10 +286,15 @@ def overlap_arrays(entry: Any) -> dict[str, np.ndarray]:
 
 # -- metrics ----------------------------------------------------------------------------------
 def confusion_matrix(logits: torch.Tensor, label: torch.Tensor, n: int = 3) -> torch.Tensor:
-    """(n, n) counts, rows = true class, columns = predicted class."""
+    """(n, n) counts, rows = true class, columns = predicted class.
+
+    n^2 masked sums rather than ``bincount``: deterministic on CUDA too (``bincount`` is not, and
+    ``train.deterministic`` would refuse it).
+    """
     pred = logits.argmax(dim=1)
-    idx = label.long() * n + pred
-    return torch.bincount(idx, minlength=n * n).reshape(n, n)
+    label = label.long()
+    rows = [torch.stack([((label == i) & (pred == j)).sum() for j in range(n)]) for i in range(n)]
+    return torch.stack(rows)
 
 
 def occupancy_metrics(
