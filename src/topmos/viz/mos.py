@@ -30,8 +30,8 @@ from topmos.evaluation.metrics import (  # noqa: E402
 
 #: outcome code -> (label, colour, marker size, draw order)
 OUTCOME_STYLE: dict[int, tuple[str, str, float, int]] = {
-    OUTCOME_IGNORED: ("ignored", "#e6d8bd", 0.3, 0),
-    OUTCOME_TN: ("TN", "#c8c8c8", 0.3, 1),
+    OUTCOME_IGNORED: ("ignored", "#e0cfa8", 0.6, 0),
+    OUTCOME_TN: ("TN", "#b4b4b4", 0.6, 1),
     OUTCOME_FP: ("FP", "#d62728", 2.0, 3),
     OUTCOME_FN: ("FN", "#1f5fd6", 2.0, 3),
     OUTCOME_TP: ("TP", "#2ca02c", 2.0, 4),
