@@ -331,9 +331,15 @@ def demo(
     Runs on a fresh install in <= 15 minutes on 2 CPU cores and prints the side-by-side table of
     the paper's metrics plus the path of a picture. A smoke test, not the paper's numbers.
     """
+    import sys
+
+    from rich.console import Console
+
     settings = replace(QUICK if quick else DemoSettings(), seed=seed)
+    # a log file or pipe gets a console wide enough for the 5-column table
+    console = Console() if sys.stdout.isatty() else Console(width=120)
     try:
-        run_demo(out, settings)
+        run_demo(out, settings, console=console)
     except (FileExistsError, RuntimeError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from exc

@@ -20,7 +20,7 @@ def comparison_table(reports: dict[str, Any], title: str = "MOS results [%]") ->
     from rich.table import Table
 
     t = Table(title=title)
-    t.add_column("metric")
+    t.add_column("metric", no_wrap=True)
     for name in reports:
         t.add_column(name, justify="right")
     first = next(iter(reports.values()))

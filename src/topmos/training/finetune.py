@@ -234,6 +234,7 @@ def fit_mos(
     were drawn (default: the given names, fraction 1).
     """
     from rich.console import Console
+    from rich.markup import escape
 
     console = console or Console()
     run_dir = Path(out_dir)
@@ -280,7 +281,7 @@ def fit_mos(
     _atomic_text(run_dir / "fewshot.json", json.dumps(fewshot_info, indent=2))
     o = config.optim
     console.print(
-        f"[bold]finetune[/bold] [{config.profile}] -> {run_dir}\n"
+        f"[bold]finetune[/bold] \\[{config.profile}] -> {escape(str(run_dir))}\n"
         f"  init: {f'{init} ({init_kind}, encoder weights only)' if init else 'from scratch'}\n"
         f"  few-shot: fraction {split.fraction:g} (seed {split.seed}) -> {len(split.train)} of "
         f"{len(split.pool)} training sequences, {len(train_keys)} scans: {', '.join(split.train)}\n"
