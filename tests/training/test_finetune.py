@@ -318,3 +318,20 @@ def test_best_checkpoints_per_metric_and_nan(tmp_path):
     restored = BestCheckpoints(tmp_path)
     restored.load_state_dict(cb.state_dict())
     assert restored.best == cb.best
+
+
+def test_resume_continues_steps_and_selection(tmp_path):
+    from topmos.training.finetune import fit_mos
+
+    train = [make_sequence(4, seed=1, name="a")]
+    val = [make_sequence(3, seed=3, name="v")]
+    base = ("augment.enabled=false", "data.max_samples=2", "fewshot.val_max_scans=2")
+    first = fit_mos(small_config("train.epochs=1", *base), train, val, tmp_path / "r")
+    assert first.global_step == 1 and len(first.history) == 1
+    with pytest.raises(FileNotFoundError, match="nothing to resume"):
+        fit_mos(small_config("train.epochs=2", *base), train, val, tmp_path / "new", resume=True)
+    again = fit_mos(small_config("train.epochs=2", *base), train, val, tmp_path / "r", resume=True)
+    assert again.global_step == 2
+    # the validation history and best values came back from the checkpoint's callback state
+    assert [h["step"] for h in again.history] == [1, 2]
+    assert again.selection["iou_wo"]["value"] >= first.selection["iou_wo"]["value"]
