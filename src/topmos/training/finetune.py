@@ -129,10 +129,15 @@ class BestCheckpoints(L.Callback):
             old = self.best.get(m, {}).get("value")
             if not math.isnan(v) and (old is None or v > old):
                 improved.append(m)
-                self.best[m] = {"value": float(v), "epoch": entry["epoch"], "step": entry["step"]}
+                self.best[m] = {
+                    "value": float(v),
+                    "epoch": entry["epoch"],
+                    "step": entry["step"],
+                    "path": str(self.dirpath / best_name(m)),
+                }
         # state first, so the checkpoints written below already hold the updated bests
         for m in improved:
-            self.best[m]["path"] = str(self._save(trainer, best_name(m)))
+            self._save(trainer, best_name(m))
         self._save(trainer, LAST)
         if trainer.is_global_zero:
             _atomic_text(

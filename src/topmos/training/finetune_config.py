@@ -150,9 +150,9 @@ def finetune_profile_defaults(profile: str) -> dict[str, Any]:
                 "model": {"plan": "tiny"},
                 "fewshot": {"val_max_scans": 16},
                 "optim": {"lr": 1e-3},
-                # one torch thread: the tiny plan's small matrix products lose far more to OpenMP
-                # synchronisation than they gain from a second thread (45x slower measured on a
-                # busy 2-core machine); the data-loader worker uses the other core
+                # one torch thread: a second one gains ~12 % on an idle 2-core machine but made a
+                # busy one 45x slower (OpenMP synchronisation); the data-loader worker uses the
+                # other core
                 "train": {
                     "epochs": 8,
                     "batch_size": 2,
