@@ -258,6 +258,8 @@ def test_finetune_overfits_tiny_set_and_selects_checkpoints(tmp_path):
     assert len(iou) == 10
     assert iou[0] < 0.2 and max(iou[-3:]) > iou[0] + 0.5, iou
     assert set(res.best) == {"recall_obj", "iou_wo"}
+    # it learned the moving cars, not only the (trivial) ego points: IoU_w/o leaves those out
+    assert res.selection["iou_wo"]["value"] > 0.5 and res.selection["recall_obj"]["value"] > 0.5
     for metric, path in res.best.items():
         assert path.is_file()
         info = res.selection[metric]
