@@ -180,7 +180,7 @@ def evaluate(
     except (InitError, DatasetError, FileNotFoundError, RuntimeError, ValueError) as exc:
         typer.echo(f"error: {exc}", err=True)
         raise typer.Exit(code=1) from exc
-    console.print(res.report.table(title=f"{checkpoint.name} on {data} [{res.split}]"))
+    console.print(res.report.table(title=f"{checkpoint.name} on {data}, split {res.split!r}"))
     console.print(
         f"{res.num_scans} scans in {res.seconds:.1f} s ({res.num_scans / max(res.seconds, 1e-9):.2f}"
         " scans/s)"
