@@ -21,10 +21,12 @@ def main() -> None:
     app()
 
 
-# Command modules (import order = order in --help).
+# Command modules, in pipeline order (import order = order in --help).
+# isort: off
+from topmos.cli import simulate as _simulate  # noqa: E402,F401
 from topmos.cli import data as _data  # noqa: E402,F401
-from topmos.cli import finetune as _finetune  # noqa: E402,F401
 from topmos.cli import overlap as _overlap  # noqa: E402,F401
 from topmos.cli import pretrain as _pretrain  # noqa: E402,F401
+from topmos.cli import finetune as _finetune  # noqa: E402,F401
 from topmos.cli import demo as _demo  # noqa: E402,F401
-from topmos.cli import simulate as _simulate  # noqa: E402,F401
+# isort: on

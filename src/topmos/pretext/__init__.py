@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import importlib
 
-#: built-in methods: name -> module (imported lazily so a broken optional method cannot break all)
+#: built-in methods: name -> module (imported on first lookup; each registers itself)
 BUILTIN = {
     "top": "topmos.pretext.top",
     "also": "topmos.pretext.also",
@@ -14,10 +14,6 @@ BUILTIN = {
 
 
 def load_builtin() -> None:
-    """Import every built-in method module that exists (each registers itself)."""
+    """Import every built-in method module (each registers itself with ``register_pretext``)."""
     for module in BUILTIN.values():
-        try:
-            importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:  # a real import error inside the method: surface it
-                raise
+        importlib.import_module(module)
