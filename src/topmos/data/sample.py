@@ -121,6 +121,10 @@ class SampleBuilder:
     def __len__(self) -> int:
         return len(self.sequence)
 
+    def full_scan(self, i: int) -> Scan:
+        """Scan ``i`` as the sequence gives it (uncropped, all labels), from the builder's cache."""
+        return self._scan(i)[0]
+
     def _scan(self, i: int) -> tuple[Scan, np.ndarray, np.ndarray]:
         """Scan ``i``, its min-range mask and its kept points as a (3, N) float32 array (cached).
 

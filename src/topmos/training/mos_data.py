@@ -190,7 +190,7 @@ class MOSDataset(Dataset):
         from topmos.evaluation.metrics import object_index_from_scan
 
         # the builder just loaded this scan; its cache spares a second read from disk
-        scan = self.builder(s)._scan(k)[0]
+        scan = self.builder(s).full_scan(k)
         mask = current_input_mask(scan, self.data)
         if int(mask.sum()) != n_current:
             raise RuntimeError(
