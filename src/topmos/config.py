@@ -26,20 +26,7 @@ class Config(BaseModel):
     @classmethod
     def load(cls, path: str | Path | None = None, overrides: list[str] | None = None) -> Self:
         """Build the config from defaults, an optional YAML file and dotted overrides."""
-        data: dict[str, Any] = {}
-        if path is not None:
-            path = Path(path)
-            if not path.is_file():
-                raise ConfigError(f"{path}: config file not found")
-            try:
-                loaded = yaml.safe_load(path.read_text())
-            except yaml.YAMLError as exc:
-                raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
-            if loaded is not None and not isinstance(loaded, dict):
-                raise ConfigError(
-                    f"{path}: top level must be a mapping, got {type(loaded).__name__}"
-                )
-            data = loaded or {}
+        data: dict[str, Any] = read_yaml_mapping(path) if path is not None else {}
         for item in overrides or []:
             apply_override(data, item)
         try:
@@ -53,6 +40,20 @@ class Config(BaseModel):
         if path is not None:
             Path(path).write_text(text)
         return text
+
+
+def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
+    """The mapping in YAML file ``path`` ({} for an empty file); errors name the file."""
+    path = Path(path)
+    if not path.is_file():
+        raise ConfigError(f"{path}: config file not found")
+    try:
+        loaded = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+    if loaded is not None and not isinstance(loaded, dict):
+        raise ConfigError(f"{path}: top level must be a mapping, got {type(loaded).__name__}")
+    return loaded or {}
 
 
 def apply_override(data: dict[str, Any], item: str) -> None:

@@ -23,10 +23,9 @@ import math
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import Field, ValidationError, field_validator
 
-from topmos.config import Config, ConfigError, apply_override
+from topmos.config import Config, ConfigError, apply_override, read_yaml_mapping
 from topmos.geometry.augment import AugmentConfig
 from topmos.models.encoder import EncoderConfig
 
@@ -135,21 +134,14 @@ class PretrainConfig(Config):
         if path is not None:
             path = Path(path)
             where = f"{path}: "
-            if not path.is_file():
-                raise ConfigError(f"{path}: config file not found")
-            try:
-                loaded = yaml.safe_load(path.read_text())
-            except yaml.YAMLError as exc:
-                raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
-            if loaded is not None and not isinstance(loaded, dict):
-                raise ConfigError(f"{path}: top level must be a mapping")
+            loaded = read_yaml_mapping(path)
             for key in ("method", "profile"):
                 if loaded and key in loaded and loaded[key] != data[key]:
                     raise ConfigError(
                         f"{path}: {key} is {loaded[key]!r} but the command asked for "
                         f"{data[key]!r}; pass it on the command line instead"
                     )
-            deep_merge(data, loaded or {})
+            deep_merge(data, loaded)
         for item in overrides or []:
             apply_override(data, item)
         try:

@@ -25,10 +25,9 @@ import copy
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
 from pydantic import Field, ValidationError, field_validator
 
-from topmos.config import Config, ConfigError, apply_override
+from topmos.config import Config, ConfigError, apply_override, read_yaml_mapping
 from topmos.models.encoder import EncoderConfig
 from topmos.models.mos_head import MOSHeadConfig
 from topmos.training.config import AugmentSettings, DataSettings, TrainSettings, deep_merge
@@ -112,20 +111,13 @@ class FinetuneConfig(Config):
         if path is not None:
             path = Path(path)
             where = f"{path}: "
-            if not path.is_file():
-                raise ConfigError(f"{path}: config file not found")
-            try:
-                loaded = yaml.safe_load(path.read_text())
-            except yaml.YAMLError as exc:
-                raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
-            if loaded is not None and not isinstance(loaded, dict):
-                raise ConfigError(f"{path}: top level must be a mapping")
+            loaded = read_yaml_mapping(path)
             if loaded and "profile" in loaded and loaded["profile"] != profile:
                 raise ConfigError(
                     f"{path}: profile is {loaded['profile']!r} but the command asked for "
                     f"{profile!r}; pass it on the command line instead"
                 )
-            deep_merge(data, loaded or {})
+            deep_merge(data, loaded)
         for item in overrides or []:
             apply_override(data, item)
         try:
