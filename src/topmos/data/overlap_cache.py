@@ -748,9 +748,21 @@ class OverlapCache:
         key = self.key(sequence)
         path = entry_path(self.root, sequence, int(index))
         if not path.is_file():
+            have = sorted(i for name, i in self.keyframes() if name == sequence)
+            hint = (
+                f"the cache has keyframes {have[0]}..{have[-1]} of {sequence}"
+                if have
+                else f"the cache has no keyframe of {sequence}"
+            )
+            if self.settings.full_window:
+                hint += (
+                    f" (only keyframes with a full window of {self.settings.n_input} input, "
+                    f"{self.settings.n_past} past and {self.settings.n_future} future scans are "
+                    "pre-processed unless `--all-keyframes`)"
+                )
             raise CacheError(
-                f"{path}: no overlap entry for {sequence}/{index} (not pre-processed; run "
-                "`topmos preprocess` again to complete the cache)"
+                f"{path}: no overlap entry for {sequence}/{index}; {hint}. If the run was "
+                "interrupted, run `topmos preprocess` again to complete the cache"
             )
         header, arrays = decode_entry(path)
         if header.get("key") != key:
