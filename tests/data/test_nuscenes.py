@@ -83,9 +83,12 @@ def test_reader_gives_the_labels_the_world_knew(nus):
 
 def test_splits_are_settings(nus):
     _, _, _, ds = nus
-    assert ds.split_names() == ["mini_train", "mini_val"]
+    assert ds.split_names() == ["mini_train", "mini_val", "train", "val"]
     assert [s.name for s in ds.sequences("mini_train")] == ["scene-0061"]
     assert [s.name for s in ds.sequences("mini_val")] == ["scene-0103"]
+    # on v1.0-mini, train / val alias the mini splits (the commands' default split is train)
+    assert [s.name for s in ds.sequences("train")] == ["scene-0061"]
+    assert [s.name for s in ds.sequences("val")] == ["scene-0103"]
 
 
 @pytest.mark.parametrize(

@@ -272,7 +272,13 @@ def _official_splits(version: str) -> dict[str, list[str]]:
         keys = ["test"]
     else:
         keys = []
-    return {k: list(scenes[k]) for k in keys}
+    splits = {k: list(scenes[k]) for k in keys}
+    if version.endswith("mini"):
+        # on the mini version `train` / `val` mean its mini splits, so commands whose default
+        # split is `train` (pre-training, fine-tuning) work on v1.0-mini unchanged
+        splits["train"] = splits["mini_train"]
+        splits["val"] = splits["mini_val"]
+    return splits
 
 
 class NuScenesDataset(Dataset):
