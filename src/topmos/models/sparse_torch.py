@@ -30,6 +30,20 @@ import torch
 from torch import Tensor
 
 PAD = 2  # max kernel radius supported by the key linearisation (5-wide kernels)
+MAP_OFFSET_CHUNK = 8  # kernel offsets per searchsorted call when building SubM maps
+NARROW = 8  # matmuls with at most this many output columns are done as the transposed product
+
+
+def _mm(a: Tensor, b: Tensor) -> Tensor:
+    """``a @ b`` for (P, I) x (I, O). For O <= NARROW the product is computed as ``(b^T a^T)^T``.
+
+    MKL's fp32 GEMM is slow for tall-skinny outputs with few columns (measured on the 2-core AMD
+    EPYC VM: (35000, 8) x (8, 8) 0.42 ms, the transposed product 0.13 ms); the result is then a
+    transposed view, which ``index_add_`` / ``+=`` accept as is.
+    """
+    if b.shape[1] <= NARROW and a.shape[0] > b.shape[1]:
+        return torch.mm(b.t(), a.t()).t()
+    return a @ b
 
 
 @dataclass
@@ -123,14 +137,19 @@ def subm_kernel_map(
     dkeys = offset_keys(offs[:center], spatial_shape)  # first half; the rest is mirrored
     in_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
     out_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
-    if center > 0 and n > 0:
-        queries = skeys.unsqueeze(0) + dkeys.unsqueeze(1)  # (K/2, N), sorted along each row
+    # a few offsets per searchsorted call: (chunk, N) temporaries stay small (fewer fresh pages,
+    # better cache use) instead of (K/2, N) int64 blocks of ~50-75 MB at 150k sites
+    chunk = MAP_OFFSET_CHUNK if n > 0 else center
+    for start in range(0, center if n > 0 else 0, chunk):
+        stop = min(center, start + chunk)
+        queries = skeys.unsqueeze(0) + dkeys[start:stop].unsqueeze(1)  # sorted along each row
         pos = torch.searchsorted(skeys, queries).clamp_(max=n - 1)
         hit_k, hit_col = torch.nonzero(skeys[pos] == queries, as_tuple=True)  # row-major: by k
         o_all = perm[hit_col]  # output row (sorted position -> row)
         i_all = perm[pos[hit_k, hit_col]]  # its neighbour at o + d_k
-        counts = torch.bincount(hit_k, minlength=center).tolist()
-        for k, (i, o) in enumerate(zip(i_all.split(counts), o_all.split(counts), strict=True)):
+        counts = torch.bincount(hit_k, minlength=stop - start).tolist()
+        for j, (i, o) in enumerate(zip(i_all.split(counts), o_all.split(counts), strict=True)):
+            k = start + j
             in_idx[k], out_idx[k] = i, o
             # mirror: offset -d_k has kernel index num_k - 1 - k, pair (o, i)
             in_idx[num_k - 1 - k], out_idx[num_k - 1 - k] = o, i
@@ -190,9 +209,9 @@ class SparseConvFunction(torch.autograd.Function):
         out = x.new_zeros(kmap.n_out, weight.shape[2])
         for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
             if k == kmap.identity:
-                out += x @ weight[k]
+                out += _mm(x, weight[k])
             elif i.numel() > 0:
-                out.index_add_(0, o, x.index_select(0, i) @ weight[k])
+                out.index_add_(0, o, _mm(x.index_select(0, i), weight[k]))
         return out
 
     @staticmethod
@@ -203,18 +222,22 @@ class SparseConvFunction(torch.autograd.Function):
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         gx = torch.zeros_like(x) if need_x else None
         gw = torch.zeros_like(weight) if need_w else None
+        # the (C_in, P) x (P, C_out) weight-gradient GEMM is faster as (C_out, P) x (P, C_in)
+        # when C_out is narrow (same MKL effect as in _mm)
+        gw_t = weight.shape[2] <= NARROW
         for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
             if k == kmap.identity:
                 if gw is not None:
-                    gw[k] = x.t() @ grad_out
+                    gw[k] = (grad_out.t() @ x).t() if gw_t else x.t() @ grad_out
                 if gx is not None:
-                    gx += grad_out @ weight[k].t()
+                    gx += _mm(grad_out, weight[k].t())
             elif i.numel() > 0:
                 g = grad_out.index_select(0, o)
                 if gw is not None:
-                    gw[k] = x.index_select(0, i).t() @ g
+                    xi = x.index_select(0, i)
+                    gw[k] = (g.t() @ xi).t() if gw_t else xi.t() @ g
                 if gx is not None:
-                    gx.index_add_(0, i, g @ weight[k].t())
+                    gx.index_add_(0, i, _mm(g, weight[k].t()))
         return gx, gw, None
 
 
