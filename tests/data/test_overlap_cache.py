@@ -205,7 +205,9 @@ def test_loader_checks(reference):
         cache.check_builder(n_past=6)
     with pytest.raises(CacheError, match="crop"):
         cache.check_builder(crop=((-1, 1), (-1, 1), (-1, 1)))
-    with pytest.raises(CacheError, match="no overlap entry for seq-a/0; the cache has keyframes 2..4"):
+    with pytest.raises(
+        CacheError, match="no overlap entry for seq-a/0; the cache has keyframes 2..4"
+    ):
         cache.load("seq-a", 0)
     with pytest.raises(CacheError, match="not in this cache"):
         cache.load("nope", 3)
