@@ -9,22 +9,10 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from topmos.cli.app import app
+from topmos.cli.app import app, reader_options
 
 labels_app = typer.Typer(help="Compute and cache labels derived from a dataset's annotations.")
 app.add_typer(labels_app, name="labels")
-
-
-def _options(pairs: list[str] | None) -> dict[str, object]:
-    import yaml
-
-    out: dict[str, object] = {}
-    for item in pairs or []:
-        if "=" not in item:
-            raise typer.BadParameter(f"{item!r}: expected KEY=VALUE (e.g. version=v1.0-mini)")
-        k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v)
-    return out
 
 
 def _fail(exc: Exception) -> None:
@@ -48,7 +36,7 @@ def info(
     from topmos.data.registry import open_dataset
 
     try:
-        ds = open_dataset(data, kind, **_options(option))
+        ds = open_dataset(data, kind, **reader_options(option))
         seqs = ds.sequences(split)
     except DatasetError as exc:
         _fail(exc)
@@ -119,7 +107,7 @@ def show(
     from topmos.data.registry import open_dataset
 
     try:
-        ds = open_dataset(data, kind, **_options(option))
+        ds = open_dataset(data, kind, **reader_options(option))
         sequence = ds.sequence(seq)
         s = sequence[scan]
     except (DatasetError, IndexError) as exc:

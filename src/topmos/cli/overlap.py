@@ -9,7 +9,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from topmos.cli.app import app
+from topmos.cli.app import app, reader_options
 
 
 def _fail(exc: Exception | str) -> None:
@@ -43,24 +43,12 @@ def _crop(value: str) -> Any:
     return ((v[0], v[1]), (v[2], v[3]), (v[4], v[5]))
 
 
-def _options(pairs: list[str] | None) -> dict[str, object]:
-    import yaml
-
-    out: dict[str, object] = {}
-    for item in pairs or []:
-        if "=" not in item:
-            raise typer.BadParameter(f"{item!r}: expected KEY=VALUE")
-        k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v)
-    return out
-
-
 def _open_sequences(data: Path, kind: str | None, split: str | None, option: list[str] | None):
     from topmos.data.readers import DatasetError
     from topmos.data.registry import open_dataset
 
     try:
-        ds = open_dataset(data, kind, **_options(option))
+        ds = open_dataset(data, kind, **reader_options(option))
         return ds.sequences(split)
     except DatasetError as exc:
         _fail(exc)
