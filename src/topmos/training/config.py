@@ -53,6 +53,20 @@ class DataSettings(Config):
     max_samples: int | None = Field(None, ge=1)  # seeded subset of keyframes (small runs)
     options: dict[str, Any] = {}  # extra keyword options of the reader
 
+    def sample_builder(self, sequence: Any) -> Any:
+        """The :class:`topmos.data.sample.SampleBuilder` of ``sequence`` with these settings."""
+        from topmos.data.sample import SampleBuilder
+
+        return SampleBuilder(
+            sequence,
+            n_input=self.n_input,
+            n_past=self.n_past,
+            n_future=self.n_future,
+            stride=self.stride,
+            crop=self.crop,
+            min_range=self.min_range,
+        )
+
 
 class AugmentSettings(Config):
     """:class:`topmos.geometry.augment.AugmentConfig` as a validated config section."""

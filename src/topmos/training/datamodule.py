@@ -108,16 +108,7 @@ class PretrainDataset(Dataset):
         """The (per-process, lazily built) sample builder of sequence position ``s``."""
         b = self._builders.get(s)
         if b is None:
-            d = self.data
-            b = SampleBuilder(
-                self.sequences[s],
-                n_input=d.n_input,
-                n_past=d.n_past,
-                n_future=d.n_future,
-                stride=d.stride,
-                crop=d.crop,
-                min_range=d.min_range,
-            )
+            b = self.data.sample_builder(self.sequences[s])
             self._builders[s] = b
         return b
 

@@ -144,16 +144,9 @@ class MOSDataset(Dataset):
     def builder(self, s: int) -> SampleBuilder:
         b = self._builders.get(s)
         if b is None:
-            d = self.data
-            b = SampleBuilder(
-                self.sequences[s],
-                n_input=d.n_input,
-                n_past=0,
-                n_future=0,
-                stride=d.stride,
-                crop=d.crop,
-                min_range=d.min_range,
-            )
+            # MOS needs no adjacent target scans, whatever the settings say
+            no_targets = self.data.model_copy(update={"n_past": 0, "n_future": 0})
+            b = no_targets.sample_builder(self.sequences[s])
             self._builders[s] = b
         return b
 
