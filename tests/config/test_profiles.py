@@ -73,7 +73,7 @@ def test_typed_overrides_apply_in_order_after_the_text_ones():
     assert (
         cfg.window.crop is None
         and cfg.k_free is None
-        and cfg == PreprocessConfig(window={"crop": None}, k_free=None)
+        and cfg == PreprocessConfig(window={"crop": None, "ego_box": "auto"}, k_free=None)
     )
 
 

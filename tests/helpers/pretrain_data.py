@@ -51,7 +51,9 @@ def build_tiny_dataset(base: Path) -> tuple[Path, Path]:
     write_kitti_sequence(tiny_sequence(), root, 0)
     cache = base / "tiny_cache"
     settings = PreprocessConfig(
-        window=SampleWindow(n_past=N_PAST, n_future=N_FUTURE, n_input=N_INPUT, crop=CROP)
+        window=SampleWindow(
+            n_past=N_PAST, n_future=N_FUTURE, n_input=N_INPUT, crop=CROP, ego_box="auto"
+        )
     )
     preprocess(open_dataset(root).sequences("train"), cache, settings, progress=False)
     return root, cache

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from tests.helpers.pretrain_data import TINY
-from topmos.config import build
+from topmos.config import EGO_BOXES, build
 from topmos.mos.checkpoint import ExportError, load_encoder, read_export
 from topmos.pipelines.pretrain import run_pretrain
 from topmos.training.datamodule import PretrainCollate, PretrainDataModule
@@ -58,7 +58,12 @@ def test_run_writes_checkpoints_logs_and_config(one_epoch_run):
     cfg, res, out = one_epoch_run
     assert res.global_step == 3 and res.epochs_done == 1  # 6 keyframes, batch 2
     assert (out / "ckpt" / "last.ckpt").is_file() and len(list((out / "ckpt").glob("epoch*"))) == 1
-    assert build("pretrain", "cpu-small", out / "config.yaml") == cfg
+    saved = build("pretrain", "cpu-small", out / "config.yaml")
+    # the saved config is the run's, with ego_box "auto" resolved to the dataset's (KITTI layout)
+    assert cfg.data.window.ego_box == "auto" and saved.data.window.ego_box == EGO_BOXES["kitti"]
+    assert saved == cfg.model_copy(
+        update={"data": cfg.data.model_copy(update={"window": saved.data.window})}
+    )
     rows = list(csv.DictReader((out / "csv" / "version_0" / "metrics.csv").open()))
     assert any(r.get("train/loss_step") for r in rows) and any(r.get("samples_per_s") for r in rows)
     assert any(r.get("train/overlap/acc_occupied_epoch") for r in rows)

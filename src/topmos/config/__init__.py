@@ -25,10 +25,11 @@ from topmos.config.model import CHANNEL_PLANS, EncoderConfig, MOSHeadConfig
 from topmos.config.preprocess import PreprocessConfig
 from topmos.config.pretrain import OptimSettings, PretrainConfig, TrainSettings
 from topmos.config.profiles import build, method_names, profile_names
-from topmos.config.window import PAPER_CROP, Box, SampleWindow
+from topmos.config.window import EGO_BOXES, PAPER_CROP, Box, SampleWindow
 
 __all__ = [
     "CHANNEL_PLANS",
+    "EGO_BOXES",
     "PAPER_CROP",
     "PAPER_FRACTIONS",
     "SELECTION_METRICS",

@@ -3,8 +3,10 @@
 A :class:`SampleWindow` says which scans make one 4D sample around a keyframe ``k`` (paper
 Sec. 3.1): the encoder input ``k, k - s, ..., k - (n_input - 1) s`` and the adjacent target scans
 ``k - n_past s .. k + n_future s`` (``s`` = ``stride``), each filtered by ``min_range`` around its
-own sensor and cropped to ``crop`` in the current sensor frame. Pre-processing, pre-training,
-fine-tuning and evaluation all take one; the overlap cache stores the one it was built with.
+own sensor (and, with ``ego_box``, without the points inside the ego-vehicle box, also in the
+scan's own sensor frame) and cropped to ``crop`` in the current sensor frame. Pre-processing,
+pre-training, fine-tuning and evaluation all take one; the overlap cache stores the one it was
+built with.
 
 A :class:`Box` is written ``[[xmin, xmax], [ymin, ymax], [zmin, zmax]]`` (metres, bounds
 inclusive) in YAML, overrides and checkpoints; it is the crop of a window and the bounded area of
@@ -13,7 +15,7 @@ the dense baselines (4DOcc, UnO).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, Literal
 
 from pydantic import ConfigDict, Field, model_serializer, model_validator
 
@@ -87,8 +89,30 @@ class Box(Config):
 #: the paper's bounded area, as 4DOcc / UnO: x, y in [-70, 70] m, z in [-4.5, 4.5] m
 PAPER_CROP = Box(x=(-70.0, 70.0), y=(-70.0, 70.0), z=(-4.5, 4.5))
 
+#: The TOP authors' ego-vehicle boxes, each in its dataset's LiDAR frame (their loaders remove the
+#: points inside from every scan of a pre-training sample): nuScenes LIDAR_TOP (x right, y
+#: forward) |x| <= 0.865 m, -1.5 <= y <= 2.5 m; KITTI Velodyne (x forward, y left)
+#: -1.56 <= x <= 2.75 m, |y| <= 1.05 m. Their boxes have no z limit; z in [-5, 5] m (own sensor
+#: frame) covers the whole height of the +-4.5 m crop.
+EGO_BOXES: dict[str, Box] = {
+    "nuscenes": Box(x=(-0.865, 0.865), y=(-1.5, 2.5), z=(-5.0, 5.0)),
+    "kitti": Box(x=(-1.56, 2.75), y=(-1.05, 1.05), z=(-5.0, 5.0)),
+}
+
+#: an ego box setting: a Box, ``"auto"`` (each sequence's, i.e. its dataset's) or None (keep all)
+EgoBox = Box | Literal["auto"] | None
+
 #: the window fields (a settings file written before the ``window`` section has them flat)
-WINDOW_FIELDS = ("n_input", "n_past", "n_future", "stride", "crop", "min_range", "full_window")
+WINDOW_FIELDS = (
+    "n_input",
+    "n_past",
+    "n_future",
+    "stride",
+    "crop",
+    "min_range",
+    "full_window",
+    "ego_box",
+)
 
 
 class SampleWindow(Config):
@@ -101,6 +125,9 @@ class SampleWindow(Config):
     crop: Box | None = PAPER_CROP  # current sensor frame, inclusive; None = no crop
     min_range: float = Field(0.0, ge=0.0)  # m around each scan's own sensor
     full_window: bool = True  # only keyframes with all input, past and future scans (as TOP)
+    # points inside this box (each scan's own sensor frame, inclusive) are removed from every
+    # scan; "auto": the sequence's own (its dataset's, EGO_BOXES); None: every point is kept
+    ego_box: EgoBox = None
 
     def keyframes(self, n_scans: int) -> list[int]:
         """Scan indices of a sequence of ``n_scans`` that are keyframes under this window: all of
@@ -115,6 +142,12 @@ class SampleWindow(Config):
         """The part that fixes the adjacent scans of a sample (what an overlap-cache entry is
         computed from): no encoder input besides the current scan, every keyframe."""
         return self.model_copy(update={"n_input": 1, "full_window": False})
+
+    def resolved(self, ego_box: Box | None) -> SampleWindow:
+        """This window with ``ego_box: auto`` replaced by ``ego_box`` (the dataset's box)."""
+        if self.ego_box != "auto":
+            return self
+        return self.model_copy(update={"ego_box": ego_box})
 
     def for_inputs(self) -> SampleWindow:
         """The encoder input only, no adjacent target scans (MOS fine-tuning and inference)."""

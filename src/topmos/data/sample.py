@@ -11,12 +11,14 @@ For scan index ``k`` of a sequence, :class:`SampleBuilder` returns a :class:`Sam
 * ``adjacent``: the ``n_past`` scans before and ``n_future`` scans after ``k`` (same stride) with
   their sensor origins in the current frame: the pre-training targets.
 
-Cropping: every scan is first filtered by ``min_range`` around *its own* sensor (this removes each
-scan's own ego returns), then transformed into the current frame and cropped to ``crop`` (a
+Cropping: every scan is first filtered in *its own* sensor frame, by ``min_range`` around its
+sensor and, with an ``ego_box``, by removing the points inside that box (both remove each scan's
+own ego returns), then transformed into the current frame and cropped to ``crop`` (a
 :class:`~topmos.config.window.Box`, bounds inclusive) in the current sensor frame.
 
 The builder of a run's :class:`~topmos.config.window.SampleWindow` is
-``SampleBuilder.from_window(sequence, window)``.
+``SampleBuilder.from_window(sequence, window)`` (``ego_box: auto`` is the sequence's own box,
+:attr:`Sequence.ego_box`; :func:`resolve_window` resolves it for a whole run).
 
 Sequence ends: scans that would fall before the first or after the last scan are simply absent, so
 near the ends ``input_time`` has fewer distinct values and ``adjacent`` is shorter. Nothing is
@@ -94,10 +96,36 @@ def range_mask(points: np.ndarray, min_range: float) -> np.ndarray:
     return np.ones(len(points), bool)
 
 
+def own_frame_mask(points: np.ndarray, min_range: float, ego_box: Crop | None) -> np.ndarray:
+    """(N,) bool: points (N, 3, own sensor frame) kept by ``min_range`` and outside ``ego_box``."""
+    keep = range_mask(points, min_range)
+    if ego_box is not None:
+        keep &= ~crop_mask(points, ego_box)
+    return keep
+
+
 def current_mask(points: np.ndarray, window: SampleWindow) -> np.ndarray:
     """(N,) bool: the points of a scan (N, 3, its own sensor frame) that the builder of ``window``
-    keeps as the current scan of a sample (``min_range``, then ``crop``)."""
-    return range_mask(points, window.min_range) & crop_mask(points, window.crop)
+    keeps as the current scan of a sample (``min_range`` and ``ego_box``, then ``crop``). The
+    window's ``ego_box`` must be resolved (not ``auto``, see :func:`resolve_window`)."""
+    if window.ego_box == "auto":
+        raise ValueError("current_mask: resolve the window's ego_box 'auto' first")
+    return own_frame_mask(points, window.min_range, window.ego_box) & crop_mask(points, window.crop)
+
+
+def resolve_window(window: SampleWindow, sequences: list[Sequence]) -> SampleWindow:
+    """``window`` with ``ego_box: auto`` replaced by the sequences' own box (the same for all of
+    them: one run reads one dataset; ValueError naming them otherwise)."""
+    if window.ego_box != "auto":
+        return window
+    boxes = {repr(getattr(s, "ego_box", None)) for s in sequences}
+    if len(boxes) > 1:
+        raise ValueError(
+            "ego_box 'auto': the sequences have different ego boxes ("
+            + "; ".join(f"{s.name}: {getattr(s, 'ego_box', None)}" for s in sequences[:4])
+            + "); give data.window.ego_box explicitly"
+        )
+    return window.resolved(getattr(sequences[0], "ego_box", None) if sequences else None)
 
 
 class SampleBuilder:
@@ -109,6 +137,7 @@ class SampleBuilder:
     stride: scan step between consecutive used scans (nuScenes keyframes: 1; KITTI 10 Hz: 5 -> 2 Hz).
     crop: bounded area in the current sensor frame (a Box or its pairs), or None for no crop.
     min_range: drop points closer than this (m) to their own sensor.
+    ego_box: drop the points inside this box (each scan's own sensor frame), or None.
     cache_size: loaded scans kept (default: enough for an in-order sweep to load each scan once).
     """
 
@@ -122,6 +151,7 @@ class SampleBuilder:
         crop: Crop | None = PAPER_CROP,
         min_range: float = 0.0,
         cache_size: int | None = None,
+        ego_box: Crop | None = None,
     ):
         if n_input < 1:
             raise ValueError(f"n_input must be >= 1, got {n_input}")
@@ -134,6 +164,7 @@ class SampleBuilder:
         self.stride = stride
         self.crop = as_box(crop)
         self.min_range = float(min_range)
+        self.ego_box = as_box(ego_box)
         window = max(n_input - 1, n_past) + n_future + 1
         self.cache_size = cache_size if cache_size is not None else window + 1
         self._cache: OrderedDict[int, tuple[Scan, np.ndarray, np.ndarray]] = OrderedDict()
@@ -146,7 +177,10 @@ class SampleBuilder:
         cls, sequence: Sequence, window: SampleWindow, cache_size: int | None = None
     ) -> SampleBuilder:
         """The builder of ``sequence`` for a :class:`SampleWindow` (``full_window`` is not the
-        builder's business: it chooses keyframes, see :meth:`SampleWindow.keyframes`)."""
+        builder's business: it chooses keyframes, see :meth:`SampleWindow.keyframes`;
+        ``ego_box: auto`` is the sequence's own box)."""
+        ego_box = window.resolved(getattr(sequence, "ego_box", None)).ego_box
+        assert ego_box != "auto"
         return cls(
             sequence,
             n_input=window.n_input,
@@ -156,6 +190,7 @@ class SampleBuilder:
             crop=window.crop,
             min_range=window.min_range,
             cache_size=cache_size,
+            ego_box=ego_box,
         )
 
     def __len__(self) -> int:
@@ -165,8 +200,14 @@ class SampleBuilder:
         """Scan ``i`` as the sequence gives it (uncropped, all labels), from the builder's cache."""
         return self._scan(i)[0]
 
+    def current_mask(self, points: np.ndarray) -> np.ndarray:
+        """(N,) bool: which points of a scan (N, 3, own sensor frame) a sample keeps as its current
+        scan (``min_range``, ``ego_box``, ``crop``)."""
+        return own_frame_mask(points, self.min_range, self.ego_box) & crop_mask(points, self.crop)
+
     def _scan(self, i: int) -> tuple[Scan, np.ndarray, np.ndarray]:
-        """Scan ``i``, its min-range mask and its kept points as a (3, N) float32 array (cached).
+        """Scan ``i``, its own-frame mask (min range, ego box) and its kept points as a (3, N)
+        float32 array (cached).
 
         The transposed copy makes the per-sample transform a (3,3)@(3,N) product and the crop
         tests run on contiguous rows (several times faster than on (N, 3) columns).
@@ -177,7 +218,7 @@ class SampleBuilder:
             return hit
         scan = self.sequence[i]
         self.loads += 1
-        keep = range_mask(scan.points, self.min_range)
+        keep = own_frame_mask(scan.points, self.min_range, self.ego_box)
         pts = scan.points if keep.all() else scan.points[keep]
         entry = (scan, keep, np.ascontiguousarray(pts.T))
         self._cache[i] = entry
@@ -186,7 +227,7 @@ class SampleBuilder:
         return entry
 
     def _in_current(self, j: int, cur_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(Nj, 3) float32 points of scan j (min-range filtered, cropped) in the current frame,
+        """(Nj, 3) float32 points of scan j (own-frame filtered, cropped) in the current frame,
         and that scan's (3,) float64 sensor origin in the current frame."""
         _, _, pts_t = self._scan(j)
         T = cur_inv @ self._poses[j]  # sensor j -> current sensor, float64

@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from topmos.config.window import Box
 from topmos.data.classes import MOS_MOVING, MOS_STATIC, MOS_UNKNOWN
 
 
@@ -207,11 +208,13 @@ class Sequence(ABC):
     """An ordered, randomly accessible sequence of scans (one KITTI sequence, one nuScenes scene).
 
     Subclasses implement ``__len__`` and ``load(i)``. ``beam_divergence`` (rad) is the sensor's,
-    needed by the TOP pre-processing.
+    needed by the TOP pre-processing; ``ego_box`` the dataset's ego-vehicle box in the sensor
+    frame (what a window's ``ego_box: auto`` stands for; None: the dataset has none).
     """
 
     name: str = ""
     beam_divergence: float = 0.003
+    ego_box: Box | None = None
 
     @abstractmethod
     def __len__(self) -> int: ...

@@ -22,6 +22,7 @@ import numpy as np
 from pydantic import field_validator, model_validator
 
 from topmos.config import Config
+from topmos.config.window import EGO_BOXES, Box
 
 
 class SensorConfig(Config):
@@ -201,6 +202,13 @@ def get_sensor(name: str) -> SensorConfig:
             f"unknown sensor preset {name!r}; choose one of: {', '.join(SENSOR_PRESETS)}"
         )
     return SensorConfig(**_PRESETS[name])
+
+
+def preset_ego_box(sensor: SensorConfig) -> Box | None:
+    """The ego box of the dataset a preset models (``nuscenes``, ``nuscenes-small`` ->
+    ``EGO_BOXES["nuscenes"]``, ``kitti*`` -> ``EGO_BOXES["kitti"]``); None for other sensors.
+    Both presets' simulated ego body lies inside its dataset's box."""
+    return EGO_BOXES.get(sensor.name.split("-")[0])
 
 
 def resolve_sensor(sensor: SensorConfig | str) -> SensorConfig:

@@ -24,7 +24,7 @@ from torch.utils.data import Dataset
 
 from topmos.config import DataSettings
 from topmos.data.objects import object_index_from_scan
-from topmos.data.sample import KeyframeSamples, current_mask
+from topmos.data.sample import KeyframeSamples, resolve_window
 from topmos.data.scan import Sequence
 from topmos.geometry.augment import Augmentation, AugmentConfig
 from topmos.models.batch import collate_inputs
@@ -73,7 +73,7 @@ class MOSDataset(KeyframeSamples, Dataset):
         if not keyframes:
             raise ValueError("no scans to load: the sequences are empty")
         # MOS needs no adjacent target scans, whatever the settings say
-        super().__init__(sequences, data.window.for_inputs(), keyframes)
+        super().__init__(sequences, resolve_window(data.window.for_inputs(), sequences), keyframes)
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
         item, epoch, s, k = self.locate(key)
@@ -105,10 +105,10 @@ class MOSDataset(KeyframeSamples, Dataset):
     def _eval_info(self, s: int, k: int, n_current: int, where: str) -> dict[str, Any]:
         # the builder just loaded this scan; its cache spares a second read from disk
         scan = self.builder(s).full_scan(k)
-        mask = current_mask(scan.points, self.data.window)
+        mask = self.builder(s).current_mask(scan.points)
         if int(mask.sum()) != n_current:
             raise RuntimeError(
-                f"{where}: {int(mask.sum())} points pass min_range/crop but the sample has "
+                f"{where}: {int(mask.sum())} points pass min_range/ego_box/crop but the sample has "
                 f"{n_current} current points (sample builder and evaluation disagree)"
             )
         info: dict[str, Any] = {"mask": mask, "name": scan.name or where, "num_points": len(scan)}

@@ -135,8 +135,22 @@ def run_pretrain(
         limit_val_batches=0,
     )
     if trainer.is_global_zero:
-        atomic_write(run_dir / "config.yaml", config.to_yaml())
-    _announce(config, module, n_items, devices, num_nodes, acc, precision, run_dir, ckpt_path)
+        # the settings as run: ego_box "auto" resolved to the dataset's box
+        atomic_write(
+            run_dir / "config.yaml", config.model_copy(update={"data": datamodule.data}).to_yaml()
+        )
+    _announce(
+        config,
+        datamodule.data,
+        module,
+        n_items,
+        devices,
+        num_nodes,
+        acc,
+        precision,
+        run_dir,
+        ckpt_path,
+    )
     trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
 
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
@@ -149,9 +163,14 @@ def run_pretrain(
     )
 
 
+def _box_text(box: Any) -> str:
+    return "none" if box is None else " x ".join(f"[{lo:g}, {hi:g}]" for lo, hi in box.pairs)
+
+
 @rank_zero_only
 def _announce(
     config: PretrainConfig,
+    data: Any,
     module: PretrainModule,
     n_items: int,
     devices: int,
@@ -177,7 +196,8 @@ def _announce(
         f"  encoder: plan {config.model.plan}, engine {module.encoder.engine}, d={config.model.out_dim}, "
         f"{n_params / 1e6:.2f} M parameters (incl. decoder)\n"
         f"  data: {n_items} keyframes; {config.data.window.n_input} input scans, "
-        f"{config.data.window.n_past} past + {config.data.window.n_future} future adjacent\n"
+        f"{config.data.window.n_past} past + {config.data.window.n_future} future adjacent, "
+        f"ego box {_box_text(data.window.ego_box)}\n"
         f"  {accelerator} x {devices} device(s) x {num_nodes} node(s), precision {precision}\n"
         f"  batch {t.batch_size} per device x {world} process(es) x {t.accumulate_grad_batches} "
         f"accumulation = global batch {config.global_batch(devices, num_nodes)}\n"

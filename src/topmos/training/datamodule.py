@@ -31,7 +31,7 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 from topmos.config import DataSettings, PretrainConfig
 from topmos.data.overlap.cache import OverlapCache
 from topmos.data.registry import open_sequences
-from topmos.data.sample import KeyframeSamples
+from topmos.data.sample import KeyframeSamples, resolve_window
 from topmos.data.scan import Sequence
 from topmos.geometry.augment import Augmentation, AugmentConfig
 from topmos.models.batch import collate_inputs
@@ -209,6 +209,7 @@ class PretrainDataModule(L.LightningDataModule):
         self._sequences = sequences
         self._cache = cache
         self.dataset: PretrainDataset | None = None
+        self.data: DataSettings | None = None  # config.data with the window resolved (setup)
 
     def setup(self, stage: str | None = None) -> None:
         if self.dataset is not None:
@@ -218,6 +219,9 @@ class PretrainDataModule(L.LightningDataModule):
             seqs = self._sequences
         else:
             seqs = open_sequences(self.data_path, cfg.data)
+        # ego_box "auto": the dataset's box, resolved once for the run (and its cache check)
+        data = cfg.data.model_copy(update={"window": resolve_window(cfg.data.window, seqs)})
+        self.data = data
         cache = self._cache
         if self.task.needs_overlap_cache and cache is None:
             if self.cache_path is None:
@@ -225,9 +229,9 @@ class PretrainDataModule(L.LightningDataModule):
                     f"method {cfg.method!r} needs the overlap cache: pass --cache CACHE "
                     "(made by `topmos preprocess`)"
                 )
-            cache = open_overlap_cache(self.cache_path, cfg.data)
+            cache = open_overlap_cache(self.cache_path, data)
         self.dataset = PretrainDataset(
-            seqs, self.task, cfg.data, cfg.augment.build(), seed=cfg.train.seed, cache=cache
+            seqs, self.task, data, cfg.augment.build(), seed=cfg.train.seed, cache=cache
         )
 
     def train_dataloader(self) -> DataLoader:

@@ -1,5 +1,6 @@
 # TOP pre-processing, the paper's settings (Sec. 3.2, appendix D) are the config's own defaults:
 # lambda_occ 0.9, a 100 m range, minimum confidence 0.1, free <= 10x and unknown <= 5x the
 # occupied samples, 6 past + 6 future adjacent scans, the +-70 m x +-70 m x +-4.5 m crop, and
-# each sequence's sensor beam divergence.
-{}
+# each sequence's sensor beam divergence. As the TOP authors' loaders, the points inside the
+# dataset's ego-vehicle box are removed from every scan (ego_box auto; none keeps them).
+window: {ego_box: auto}

@@ -2,7 +2,7 @@
 # subset of 16 keyframes. The learning rate is 60x the paper's (5e-5 is tuned for ~170k steps of
 # a wider network), so that a few dozen steps visibly learn.
 model: {plan: tiny}
-data: {max_samples: 16}
+data: {max_samples: 16, window: {ego_box: auto}}  # ego box as the paper profile
 optim: {lr_start: 1.0e-4, lr_max: 3.0e-3, warmup_fraction: 0.05}
 train:
   epochs: 5

@@ -2,6 +2,10 @@
 # the paper's encoder (d = 128, 0.1 m voxels), 6 input scans, 6 past + 6 future adjacent scans,
 # crop x, y in [-70, 70] m, z in [-4.5, 4.5] m, AdamW with weight decay 1e-4 and a warm-up cosine
 # (2 % warm-up). Each method's section holds its authors' schedule and what the method needs.
+# As the TOP authors' loaders of all four methods, the points inside the dataset's ego-vehicle box
+# are removed from every scan of a sample (ego_box auto; none keeps them).
+data:
+  window: {ego_box: auto}
 methods:
   top:
     optim: {lr_start: 5.0e-6, lr_max: 5.0e-5}

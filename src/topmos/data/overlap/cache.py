@@ -73,7 +73,10 @@ class OverlapCache:
 
     def check_window(self, window: SampleWindow) -> None:
         """Raise CacheError unless ``window`` has the adjacent scans the cache was built with
-        (:meth:`SampleWindow.for_targets`: n_past, n_future, stride, crop, min_range)."""
+        (:meth:`SampleWindow.for_targets`: n_past, n_future, stride, crop, min_range, ego_box;
+        an ``ego_box: auto`` must be resolved first, :func:`topmos.data.sample.resolve_window`)."""
+        if window.ego_box == "auto":
+            raise CacheError(f"{self.root}: check_window needs the run's resolved ego_box")
         have, want = self.window.for_targets(), window.for_targets()
         if have == want:
             return

@@ -21,9 +21,11 @@ interrupted and resumed run gives a byte-identical cache.
 
 Keying: every setting that changes an entry (:func:`entry_settings`: ``beam_divergence``
 actually used, ``lambda_occ``, ``max_range``, ``min_confidence``, ``k_free``, ``k_unknown``,
-``seed``, the window's ``n_past``, ``n_future``, ``stride``, ``crop``, ``min_range`` and the format
-version) goes into a hash stored in every entry. ``window.n_input`` and ``window.full_window``
-only choose which keyframes are processed and are not part of the key.
+``seed``, the window's ``n_past``, ``n_future``, ``stride``, ``crop``, ``min_range``, ``ego_box``,
+``coplanarity_normal`` and the format version) goes into a hash stored in every entry.
+``window.n_input`` and ``window.full_window`` only choose which keyframes are processed and are not
+part of the key. Settings added after format 1 enter the key only when they differ from what every
+earlier cache was computed with (:data:`LATER_KEYED`), so caches built before stay valid.
 """
 
 from __future__ import annotations
@@ -54,12 +56,23 @@ class CacheError(ValueError):
     """An overlap cache is missing, corrupt, or was built with other settings (names the path)."""
 
 
+#: settings keyed since format 1 -> the value every cache of before was computed with (a cache
+#: key leaves them out at that value, so those caches stay valid)
+LATER_KEYED: dict[str, Any] = {"ego_box": None, "coplanarity_normal": "unit"}
+
+
 def entry_settings(config: PreprocessConfig, beam_divergence: float) -> dict[str, Any]:
     """The settings that determine an entry (in its header, hashed into its key), flat: every
-    field but ``window.n_input`` / ``window.full_window``, with the beam divergence used."""
+    field but ``window.n_input`` / ``window.full_window``, with the beam divergence used. The
+    window's ``ego_box`` must be resolved (the preprocessing resolves ``auto`` first)."""
+    if config.window.ego_box == "auto":
+        raise CacheError("entry_settings: resolve the window's ego_box 'auto' first")
     d = config.model_dump(mode="json", exclude={"window"})
     window = config.window.for_targets().model_dump(mode="json")
     d.update({k: v for k, v in window.items() if k not in ("n_input", "full_window")})
+    for name, before in LATER_KEYED.items():
+        if name in d and d[name] == before:
+            del d[name]
     d["beam_divergence"] = float(beam_divergence)
     d["format_version"] = FORMAT_VERSION
     return d

@@ -37,7 +37,7 @@ from topmos.data.overlap.format import (
     read_params,
     write_manifest,
 )
-from topmos.data.sample import SampleBuilder
+from topmos.data.sample import SampleBuilder, resolve_window
 from topmos.data.scan import Sequence
 from topmos.geometry.overlap import LABEL_NAMES
 from topmos.io import Progress, ProgressArg, atomic_write, remove_stale_temps
@@ -169,6 +169,8 @@ def preprocess(
     """
     t0 = time.perf_counter()
     config = config or PreprocessConfig()
+    # the cache records the ego box actually used ("auto": the sequences' own)
+    config = config.model_copy(update={"window": resolve_window(config.window, list(sequences))})
     out = Path(out)
     if num_shards < 1 or not 0 <= shard < num_shards:
         raise ValueError(f"shard {shard} of {num_shards}: need num_shards >= 1, 0 <= shard < K")

@@ -16,9 +16,11 @@ from __future__ import annotations
 import importlib.util
 import re
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
+from topmos.config.window import EGO_BOXES, Box
 from topmos.data.readers import Dataset, DatasetError, check_not_empty, finite_mask
 from topmos.data.readers.kitti import parse_kitti_poses, read_kitti_bin
 from topmos.data.scan import Scan, Sequence
@@ -283,7 +285,10 @@ class CustomSequence(Sequence):
 
 class CustomDataset(Dataset):
     """Scan folders without labels. Options: ``poses`` (file or folder of ``<name>.txt``),
-    ``beam_divergence`` (rad, default 0.003), ``scan_period`` (s, default 0.1)."""
+    ``beam_divergence`` (rad, default 0.003), ``scan_period`` (s, default 0.1), ``ego_box``
+    (the ego-vehicle box in the sensor frame that a window's ``ego_box: auto`` stands for: a
+    box ``[[xmin, xmax], [ymin, ymax], [zmin, zmax]]`` or a dataset name of
+    :data:`~topmos.config.window.EGO_BOXES`; default none)."""
 
     kind = "custom"
 
@@ -293,8 +298,10 @@ class CustomDataset(Dataset):
         poses: Path | str | None = None,
         beam_divergence: float = 0.003,
         scan_period: float = 0.1,
+        ego_box: Any = None,
     ):
         super().__init__(root)
+        self.ego_box = _ego_box_option(ego_box, self.root)
         self.folders = find_scan_folders(self.root)
         if not self.folders:
             raise DatasetError(
@@ -334,6 +341,23 @@ class CustomDataset(Dataset):
         if name not in self._by_name:
             raise self._unknown_sequence(name)
         folder = self._by_name[name]
-        return CustomSequence(
+        seq = CustomSequence(
             folder, self._poses_file(folder), self.beam_divergence, self.scan_period
         )
+        seq.ego_box = self.ego_box
+        return seq
+
+
+def _ego_box_option(value: Any, root: Path) -> Box | None:
+    """The ``ego_box`` reader option as a Box (None: no ego box)."""
+    if value is None or isinstance(value, Box):
+        return value
+    if isinstance(value, str) and value in EGO_BOXES:
+        return EGO_BOXES[value]
+    try:
+        return Box.model_validate(value)
+    except ValueError as exc:
+        raise DatasetError(
+            f"{root}: ego_box option {value!r}: give [[xmin, xmax], [ymin, ymax], [zmin, zmax]] "
+            f"(m) or one of {', '.join(EGO_BOXES)}"
+        ) from exc

@@ -21,6 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
+from topmos.config.window import EGO_BOXES
 from topmos.data.classes import KITTI_TO_CLS, MOS_MOVING, MOS_STATIC, MOS_UNKNOWN, Cls
 from topmos.data.readers import Dataset, DatasetError, check_not_empty, finite_mask
 from topmos.data.scan import Scan, Sequence
@@ -117,6 +118,7 @@ class KittiSequence(Sequence):
         self.folder = Path(folder)
         self.name = self.folder.name
         self.beam_divergence = beam_divergence
+        self.ego_box = EGO_BOXES["kitti"]
         vel = self.folder / "velodyne"
         if not vel.is_dir():
             raise DatasetError(f"{vel}: missing velodyne folder")

@@ -27,6 +27,7 @@ from typing import Any
 
 import numpy as np
 
+from topmos.config.window import EGO_BOXES
 from topmos.data.classes import NUSC_32_TO_16, NUSC_LIDARSEG_NAMES, Cls, nusc_category_group
 from topmos.data.readers import Dataset, DatasetError, check_not_empty, finite_mask
 from topmos.data.readers.nuscenes_labels import (
@@ -134,6 +135,7 @@ class NuScenesSequence(Sequence):
         self.scene = scene
         self.name = scene["name"]
         self.beam_divergence = dataset.beam_divergence
+        self.ego_box = EGO_BOXES["nuscenes"]
         self.sample_tokens: list[str] = []
         tok = scene["first_sample_token"]
         while tok:

@@ -13,7 +13,7 @@ from collections.abc import Callable
 import numpy as np
 
 from topmos.data.scan import InMemorySequence
-from topmos.data.sensors import SensorConfig, resolve_sensor
+from topmos.data.sensors import SensorConfig, preset_ego_box, resolve_sensor
 from topmos.data.simulator.caster import Caster, build_world
 from topmos.data.simulator.world import WorldConfig
 
@@ -44,8 +44,9 @@ def simulate_sequence(
 
     The returned :class:`InMemorySequence` carries ``keyframe_every``, ``sensor``,
     ``sensor_to_vehicle`` (4, 4) (vehicle = ego frame: x fwd, y left, z up, on the ground),
-    ``sweep_indices`` (index of each scan among the sweeps), ``ego_speed`` (S,) m/s and
-    ``beam_divergence``.
+    ``sweep_indices`` (index of each scan among the sweeps), ``ego_speed`` (S,) m/s,
+    ``beam_divergence`` and ``ego_box`` (:func:`~topmos.data.sensors.preset_ego_box`: the box of
+    the dataset the sensor preset models, as its reader gives it).
     """
     sensor = resolve_sensor(sensor)
     cfg = world if world is not None else WorldConfig()
@@ -64,6 +65,7 @@ def simulate_sequence(
         if progress is not None:
             progress(j + 1)
     seq = InMemorySequence(scans, name=label, beam_divergence=sensor.beam_divergence)
+    seq.ego_box = preset_ego_box(sensor)
     seq.keyframe_every = 1 if keyframes_only else kf
     seq.sensor = sensor
     seq.sensor_to_vehicle = caster.T_vs.copy()
