@@ -44,7 +44,8 @@ def test_each_method_has_its_authors_schedule(method, schedule, past, future):
 def test_every_registered_method_has_a_section_in_every_profile():
     for profile in profile_names("pretrain"):
         assert method_names(profile) == sorted(PRETEXT)
-    assert profile_names("pretrain") == profile_names("finetune") == ["cpu-small", "paper"]
+    assert profile_names("pretrain") == ["cpu-small", "paper"]
+    assert profile_names("finetune") == ["cpu-small", "kitti", "paper"]
     assert profile_names("preprocess") == ["paper"]
 
 
@@ -68,7 +69,7 @@ def test_typed_overrides_apply_in_order_after_the_text_ones():
         overrides=["fewshot.fraction=0.5", ("fewshot.fraction", 0.2), ("loss.pos_weight", None)],
     )
     assert cfg.fewshot.fraction == 0.2 and cfg.loss.pos_weight is None
-    assert cfg.data.window.n_past == 0 and not cfg.data.window.full_window
+    assert cfg.data.window.n_past == 0 and cfg.data.window.full_window
     cfg = build("preprocess", overrides=[("window.crop", None), ("k_free", None)])
     assert (
         cfg.window.crop is None

@@ -23,6 +23,7 @@ def reference_overlap(
     lambda_occ: float = 0.9,
     max_range: float = 100.0,
     min_confidence: float = 0.1,
+    normal: str = "unit",
 ) -> dict[str, np.ndarray]:
     P = np.asarray(current_points, np.float64)
     Q = np.asarray(adjacent_points, np.float64)
@@ -52,7 +53,8 @@ def reference_overlap(
         n = np.cross(d_i, a)
         if np.linalg.norm(n) <= PARALLEL_EPS * np.linalg.norm(a):
             continue
-        n = n / np.linalg.norm(n)
+        # the unit normal, or the paper's formula as written: d_i x a/|a| (length |d_i x a|/|a|)
+        n = n / np.linalg.norm(n) if normal == "unit" else n / np.linalg.norm(a)
         pair = good & (np.abs(d_j @ n) <= np.sin(theta / 2))
         for j in np.flatnonzero(pair):
             m = np.cross(d_i, d_j[j])

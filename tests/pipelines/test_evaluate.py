@@ -138,13 +138,16 @@ def test_evaluate_checkpoint_kitti_layout_matches_semantic_kitti_api(tmp_path):
         net=Oracle(),
         config=cfg,
     )
-    assert res.split == "val" and res.sequences == ["08"] and res.num_scans == 5
-    assert len(res.predictions) == 5 and len(res.pictures) == 2
+    # n_input 2 with full_window: scan 0 has no past scan and is left out (and counted)
+    assert res.split == "val" and res.sequences == ["08"] and res.num_scans == 4
+    assert res.excluded_scans == 1 and "fewer than 2 input scans" in res.excluded_reason
+    assert len(res.predictions) == 4 and len(res.pictures) == 2
+    assert not (out / "predictions" / "sequences" / "08" / "predictions" / "000000.label").exists()
     for p in res.pictures:
         assert p.stat().st_size > 5000
-    # the written .label files, scored like semantic-kitti-api, give the report's moving IoU
-    api = evaluate_kitti_predictions(root, out / "predictions", ["08"])
-    assert api.iou_moving == pytest.approx(res.report.iou, abs=1e-12)
+    # the API needs a file per labelled scan: a full-window evaluation has none for scan 0
+    with pytest.raises(ValueError, match="missing"):
+        evaluate_kitti_predictions(root, out / "predictions", ["08"])
     assert res.report.iou == res.report.iou_wo  # KITTI: ego returns are unlabeled
     assert 0.2 < res.report.iou < 1.0
     # the files hold the predictions (not predicted outside the crop -> 0 -> reads as -1)
@@ -161,6 +164,23 @@ def test_evaluate_checkpoint_kitti_layout_matches_semantic_kitti_api(tmp_path):
     assert js["metrics"]["iou"] == pytest.approx(res.report.iou)
     assert js["config"]["data"]["window"]["crop"] == [[-12.0, 12.0], [-12.0, 12.0], [-3.0, 3.0]]
     assert js["metrics"]["confusion"]["tp"] == res.report.confusion.tp
+    assert js["excluded_scans"] == 1 and js["all_scans"] is False
+    # --all-scans: every labelled scan, the first with the history it has
+    every = evaluate_checkpoint(
+        tmp_path / "oracle.ckpt",
+        root,
+        out_dir=tmp_path / "eval_all",
+        write_predictions=True,
+        progress=False,
+        net=Oracle(),
+        config=cfg,
+        all_scans=True,
+    )
+    assert every.num_scans == 5 and every.excluded_scans == 0
+    assert every.report.confusion.tp > res.report.confusion.tp
+    # the written .label files, scored like semantic-kitti-api, give the report's moving IoU
+    api = evaluate_kitti_predictions(root, tmp_path / "eval_all" / "predictions", ["08"])
+    assert api.iou_moving == pytest.approx(every.report.iou, abs=1e-12)
 
 
 def _checkpoint(tmp_path: Path, cfg: FinetuneConfig) -> tuple[Path, MOSModule]:

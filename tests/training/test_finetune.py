@@ -29,7 +29,7 @@ def test_fewshot_split_is_seeded_disjoint_and_sized():
     assert a == b
     assert a.train != c.train
     assert len(a.val) == 4 and len(a.pool) == 36
-    assert len(a.train) == 4  # round(0.1 * 36) = 4
+    assert len(a.train) == 4  # round(0.1 * 40) = 4 (of the training split, the default)
     assert not set(a.train) & set(a.val)
     assert set(a.train) <= set(a.pool) and set(a.pool) | set(a.val) == set(names)
     full = select_fewshot(names, 1.0, seed=3, val_fraction=0.1)
@@ -49,6 +49,61 @@ def test_fewshot_split_errors_and_val_split():
         select_fewshot(["a", "b"], 0.0, seed=0)
     s = select_fewshot(["a", "b", "c"], 1.0, seed=0, val_names=["v1", "b"])
     assert s.val == ["v1", "b"] and sorted(s.train) == ["a", "c"]
+
+
+def _kitti_like(seed: int = 0) -> tuple[list[str], dict[str, list[int]]]:
+    """10 sequences of very different lengths (as SemanticKITTI's training split), 5 scans of
+    history each dropped (the full-window keyframes)."""
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(30, 500, size=10)
+    names = [f"{i:02d}" for i in range(10)]
+    return names, {n: list(range(5, int(length))) for n, length in zip(names, lengths, strict=True)}
+
+
+@pytest.mark.parametrize("fraction_of", ["train", "pool"])
+def test_scan_subsets_hit_the_share_are_nested_seeded_and_leave_validation_whole(fraction_of):
+    names, keys = _kitti_like()
+    splits = {
+        f: select_fewshot(names, f, 3, 0.1, unit="scan", fraction_of=fraction_of, keyframes=keys)
+        for f in (0.1, 0.2, 0.5)
+    }
+    for f, sp in splits.items():
+        ref = names if fraction_of == "train" else sp.pool
+        n_ref = sum(len(keys[n]) for n in ref)
+        got = sum(len(v) for v in sp.scans.values())
+        assert abs(got - f * n_ref) <= 0.5  # within one scan of the requested share
+        assert sp.shares["scans"] == got and sp.shares["scans_of"] == n_ref
+        assert sp.shares["scan_share"] == pytest.approx(got / n_ref)
+        assert len(sp.val) == 1 and not set(sp.val) & set(sp.train)  # validation: whole sequences
+        assert set(sp.scans) == set(sp.train) <= set(sp.pool)
+        for name, ks in sp.scans.items():
+            assert ks == sorted(set(ks)) and set(ks) <= set(keys[name])
+        assert sp.unit == "scan" and sp.fraction_of == fraction_of
+    # nested: a larger fraction keeps every scan of a smaller one (same seed)
+    small, mid, big = (splits[f].scans for f in (0.1, 0.2, 0.5))
+    for a, b in ((small, mid), (mid, big)):
+        assert all(set(a[n]) <= set(b.get(n, [])) for n in a)
+    kw = {"unit": "scan", "fraction_of": fraction_of, "keyframes": keys}
+    again = select_fewshot(names, 0.2, 3, 0.1, **kw)
+    other = select_fewshot(names, 0.2, 4, 0.1, **kw)
+    assert again == splits[0.2] and other.scans != splits[0.2].scans
+
+
+def test_sequence_subsets_report_the_scan_share_they_get():
+    names, keys = _kitti_like()
+    sp = select_fewshot(names, 0.1, 0, 0.1, keyframes=keys)  # unit sequence, of the train split
+    assert sp.unit == "sequence" and sp.scans is None and len(sp.train) == 1  # round(0.1 * 10)
+    n_all = sum(len(v) for v in keys.values())
+    assert sp.shares["scans"] == len(keys[sp.train[0]]) and sp.shares["scans_of"] == n_all
+    assert sp.shares["sequence_share"] == pytest.approx(0.1)
+    text = sp.describe()
+    assert "1 of 10 sequences (10.0 %)" in text and f"of {n_all} scans" in text
+    # the reference changes the count: 25 % of the 10 training sequences is 3 (2.5 rounds up),
+    # 25 % of the 9 pool sequences 2
+    assert len(select_fewshot(names, 0.25, 0, 0.1, fraction_of="train").train) == 3
+    assert len(select_fewshot(names, 0.25, 0, 0.1, fraction_of="pool").train) == 2
+    with pytest.raises(ValueError, match="needs the keyframes"):
+        select_fewshot(names, 0.1, 0, unit="scan")
 
 
 # --- config, loss, schedule --------------------------------------------------------------------
@@ -118,7 +173,11 @@ def test_finetune_overfits_tiny_set_and_selects_checkpoints(tmp_path):
     from topmos.training.finetune import fit_mos
 
     cfg = small_config(
-        "train.epochs=10", "optim.lr=0.003", "augment.enabled=false", "fewshot.val_max_scans=3"
+        "train.epochs=10",
+        "optim.lr=0.003",
+        "augment.enabled=false",
+        "fewshot.val_max_scans=3",
+        "data.window.full_window=false",  # every scan of the short sequences
     )
     train = [make_sequence(5, seed=1, name="a"), make_sequence(5, seed=2, name="b")]
     val = [make_sequence(4, seed=3, name="v")]
@@ -137,7 +196,7 @@ def test_finetune_overfits_tiny_set_and_selects_checkpoints(tmp_path):
         # the stored checkpoint reproduces its validation number
         net, loaded = load_mos_checkpoint(path)
         assert loaded.model.plan == "tiny"
-        keys = sample_keyframes(val, 3, cfg.train.seed, salt=1)  # what fit_mos validated
+        keys = sample_keyframes(val, 3, cfg.train.seed, 1, cfg.data.window)  # what fit_mos used
         report, _, n = evaluate_model(net, val, loaded.data, keyframes=keys, progress=False)
         assert n == 3
         assert getattr(report, metric) == pytest.approx(info["value"], abs=1e-9)
@@ -148,6 +207,34 @@ def test_finetune_overfits_tiny_set_and_selects_checkpoints(tmp_path):
     assert (tmp_path / "run" / "ckpt" / "last.ckpt").is_file()
     with pytest.raises(FileExistsError, match="--resume"):
         fit_mos(cfg, train, val, tmp_path / "run")
+
+
+def test_fit_uses_full_windows_and_the_drawn_scans_and_counts_the_rest(tmp_path):
+    from topmos.training.fewshot import FewShotSplit
+    from topmos.training.finetune import fit_mos
+
+    cfg = small_config("train.epochs=1", "train.max_steps=1", "augment.enabled=false")
+    assert cfg.data.window.full_window and cfg.data.window.n_input == 3  # the default: on
+    train = [make_sequence(6, seed=1, name="a"), make_sequence(5, seed=2, name="b")]
+    val = [make_sequence(5, seed=3, name="v")]
+    split = FewShotSplit(["a", "b"], ["v"], ["a", "b"], 0.5, 0, unit="scan", scans={"a": [2, 4]})
+    fit_mos(cfg, train, val, tmp_path / "run", split=split)
+    fs = json.loads((tmp_path / "run" / "fewshot.json").read_text())
+    # training: the drawn scans only; validation: the 3 of 5 scans with 2 scans of history
+    assert fs["train_scans"] == 2 and fs["val_scans"] == 3
+    assert (
+        fs["excluded_scans"] == {"train": 4, "val": 2} and "fewer than 3" in fs["excluded_reason"]
+    )
+    assert fs["scans"] == {"a": [2, 4]} and fs["unit"] == "scan"
+    # full_window off: every scan
+    off = cfg.model_copy(
+        update={"data": cfg.data.model_copy(update={"window": cfg.data.window.model_copy(
+            update={"full_window": False})})}
+    )  # fmt: skip
+    fit_mos(off, train, val, tmp_path / "off")
+    fs = json.loads((tmp_path / "off" / "fewshot.json").read_text())
+    assert fs["train_scans"] == 11 and fs["val_scans"] == 5
+    assert fs["excluded_scans"] == {"train": 0, "val": 0}
 
 
 class _FakeTrainer:

@@ -23,10 +23,15 @@ def finetune(
         "(only the encoder is taken); omit to train from scratch",
     ),
     fraction: float | None = typer.Option(
-        None, "--fraction", help="labelled fraction of the training sequences: 0.05|0.1|0.2|0.5|1.0"
+        None,
+        "--fraction",
+        help="labelled fraction of the training split (its sequences, or scans with "
+        "fewshot.unit=scan): 0.05|0.1|0.2|0.5|1.0",
     ),
     seed: int | None = typer.Option(None, "--seed", help="seed of the subset and the run"),
-    profile: str = typer.Option("paper", "--profile", help="paper | cpu-small"),
+    profile: str = typer.Option(
+        "paper", "--profile", help="paper (nuScenes) | kitti (SemanticKITTI transfer) | cpu-small"
+    ),
     config: Path | None = typer.Option(None, "--config", help="YAML file with overrides"),
     set_: list[str] = typer.Option(
         [], "--set", help="override a setting, e.g. --set train.epochs=50 (repeatable)"
@@ -119,6 +124,13 @@ def evaluate(
     max_scans: int | None = typer.Option(
         None, "--max-scans", help="evaluate a seeded subset of this many scans"
     ),
+    all_scans: bool = typer.Option(
+        False,
+        "--all-scans",
+        help="evaluate every labelled scan, also those without a full input window (the first "
+        "of each sequence get the history they have); default: as the checkpoint's "
+        "data.window.full_window",
+    ),
 ) -> None:
     """Recall_obj, IoU_w/o and IoU of a fine-tuned checkpoint on a dataset split."""
     from topmos.pipelines.evaluate import evaluate_checkpoint
@@ -139,10 +151,13 @@ def evaluate(
             device=device,
             max_scans=max_scans,
             console=console,
+            all_scans=all_scans,
         )
     except (FileNotFoundError, RuntimeError, ValueError) as exc:
         fail(exc)  # also InitError, DatasetError: ValueErrors naming the file
     console.print(res.report.table(title=f"{checkpoint.name} on {data}, split {res.split!r}"))
+    if res.excluded_scans:
+        console.print(f"{res.excluded_scans} scans not evaluated: {res.excluded_reason}")
     console.print(
         f"{res.num_scans} scans in {res.seconds:.1f} s ({res.num_scans / max(res.seconds, 1e-9):.2f}"
         " scans/s)"

@@ -30,6 +30,11 @@ class AugmentSettings(Config):
     scale: tuple[float, float] = (0.95, 1.05)
     jitter_sigma: float = Field(0.01, ge=0.0)
     jitter_clip: float = Field(0.05, ge=0.0)
+    # the TOP authors' (and 4DMOS's) code also perturbs the rotation (sigma 0.06, clip 0.18 rad
+    # about x, y, z) and shifts by U(-0.1, 0.1) m; off by default (the paper does not list them)
+    perturb_sigma: float = Field(0.0, ge=0.0)
+    perturb_clip: float = Field(0.18, ge=0.0)
+    shift: float = Field(0.0, ge=0.0)
 
     def build(self) -> AugmentConfig:
         return AugmentConfig(**self.model_dump())

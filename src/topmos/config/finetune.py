@@ -1,12 +1,15 @@
 """Settings of a few-shot MOS fine-tuning run (paper Sec. 5 and appendix D).
 
 Built by :func:`topmos.config.build` ``("finetune", profile, path, overrides)``, lowest priority
-first, from a **profile** (``topmos/config/profiles/finetune-<profile>.yaml``: ``paper`` or
-``cpu-small``), an optional YAML file and dotted overrides, like the pre-training config.
+first, from a **profile** (``topmos/config/profiles/finetune-<profile>.yaml``: ``paper``,
+``kitti`` or ``cpu-small``), an optional YAML file and dotted overrides, like the pre-training config.
 
-``paper`` (appendix D): Adam, lr 1e-4 multiplied by 0.99 after every *epoch* (see
+``paper`` (appendix D, nuScenes): Adam, lr 1e-4 multiplied by 0.99 after every *epoch* (see
 ``lr_decay_unit`` below), batch 4 (the paper uses 8 for the 50 % subset, set it with
-``--set train.batch_size=8``), 400 epochs, the paper's encoder, 6 input scans.
+``--set train.batch_size=8``), 400 epochs, the paper's encoder, 6 input scans, subsets of scenes.
+
+``kitti`` (Sec. 5.3, appendix D, SemanticKITTI transfer): the same optimiser, batch 2, 300
+epochs, 6 input scans at 2 Hz (``stride: 5`` of the 10 Hz scans), subsets of scans.
 
 ``cpu-small``: the tiny channel plan, a few epochs, batch 2 and a 10x larger learning rate
 (1e-3, as the pre-training ``cpu-small`` profile: the paper's 1e-4 is tuned for 400+ epochs, and
@@ -29,7 +32,7 @@ from pydantic import Field, field_validator
 from topmos.config.base import Config
 from topmos.config.data import AugmentSettings, DataSettings
 from topmos.config.model import EncoderConfig, MOSHeadConfig
-from topmos.config.pretrain import Profile, TrainSettings
+from topmos.config.pretrain import TrainSettings
 from topmos.config.window import SampleWindow
 
 #: the subset sizes of the paper's few-shot tables (any fraction in (0, 1] is accepted)
@@ -39,16 +42,21 @@ SELECTION_METRICS = ("recall_obj", "iou_wo")
 
 
 class FewShotSettings(Config):
-    """Which training sequences are labelled, and the validation set for model selection.
+    """Which training scans are labelled, and the validation set for model selection.
 
     The training split is shuffled with ``seed``; the first ``val_fraction`` of its sequences (at
-    least 1) form the validation set, and ``fraction`` of the remaining sequences (at least 1,
-    rounded to the nearest count) form the labelled subset. So the two are disjoint and
-    ``fraction: 1.0`` trains on every training sequence that is not used for validation.
-    ``val_split`` instead takes the validation sequences from another split of the dataset.
+    least 1) form the validation set, the others the pool. The labelled subset is drawn from the
+    pool: ``fraction`` (at least one unit, rounded to the nearest count) of the whole training
+    split's units (``fraction_of: train``, the paper's "subsets of the training set") or of the
+    pool's (``pool``), the unit being a whole sequence (``unit: sequence``, nuScenes scenes) or a
+    single scan (``scan``, SemanticKITTI's few long sequences). So subset and validation are
+    disjoint and ``fraction: 1.0`` trains on the whole pool. ``val_split`` instead takes the
+    validation sequences from another split of the dataset.
     """
 
     fraction: float = Field(0.1, gt=0.0, le=1.0)
+    unit: Literal["sequence", "scan"] = "sequence"
+    fraction_of: Literal["pool", "train"] = "train"
     seed: int = 0
     val_fraction: float = Field(0.1, gt=0.0, lt=1.0)
     val_split: str | None = None
@@ -78,10 +86,10 @@ class LossSettings(Config):
 class FinetuneConfig(Config):
     """Everything a fine-tuning run needs besides the data path and the init checkpoint."""
 
-    profile: Profile = "paper"
+    profile: Literal["paper", "kitti", "cpu-small"] = "paper"
     model: EncoderConfig = EncoderConfig()
     head: MOSHeadConfig = MOSHeadConfig()
-    data: DataSettings = DataSettings(window=SampleWindow(n_past=0, n_future=0, full_window=False))
+    data: DataSettings = DataSettings(window=SampleWindow(n_past=0, n_future=0))
     fewshot: FewShotSettings = FewShotSettings()
     augment: AugmentSettings = AugmentSettings()
     optim: FinetuneOptim = FinetuneOptim()

@@ -27,6 +27,10 @@ class EncoderConfig(Config):
     in_channels: int = 1
     out_dim: int = 128
     bn_momentum: float = 0.1
+    # time extent of the stem kernel (5, 5, 5, t) and of the down/up kernels (2, 2, 2, t): 1 and 1
+    # as 4DMOS's MinkUNet; the TOP authors' code has 5 and 2 (a 5^4 stem, 2^4 down/up)
+    stem_time_kernel: Literal[1, 3, 5] = 1
+    updown_time_kernel: Literal[1, 2] = 1
 
     @field_validator("planes")
     @classmethod
@@ -53,8 +57,16 @@ class EncoderConfig(Config):
 
 
 class MOSHeadConfig(Config):
-    """Widths between the encoder's ``out_dim`` features and the single logit."""
+    """Widths between the encoder's features and the single logit.
 
+    ``on: features``: the head reads the encoder's ``out_dim`` (d = 128) output, whose final 1x1
+    layer comes pre-trained with the encoder. ``on: last_block``: as the TOP authors' fine-tuning,
+    the pre-trained final layer is bypassed (frozen, unused) and the head reads the UNet's last
+    block (``p7`` channels); with ``hidden: []`` the head is then one fresh linear layer, the
+    authors' ``final``.
+    """
+
+    on: Literal["features", "last_block"] = "features"
     hidden: list[int] = [64]
     norm: Literal["layer", "batch"] | None = None
     dropout: float = 0.0

@@ -6,6 +6,8 @@ only choose the keyframes that get one (see :mod:`topmos.data.overlap`).
 
 from __future__ import annotations
 
+from typing import Literal
+
 from pydantic import Field
 
 from topmos.config.window import Windowed
@@ -21,3 +23,7 @@ class PreprocessConfig(Windowed):
     k_free: float | None = Field(10.0, ge=0.0)  # cap: free <= k_free * occupied; None = all
     k_unknown: float | None = Field(5.0, ge=0.0)  # cap: unknown <= k_unknown * occupied
     seed: int = 0
+    # the reference plane's normal in the coplanarity test: "unit" (normalised, the paper's words
+    # "unit normal vector") or "unnormalised" (its formula d_i x a/|a| as written, the TOP
+    # authors' code; admits more pairs)
+    coplanarity_normal: Literal["unit", "unnormalised"] = "unit"

@@ -1,11 +1,15 @@
 """Data augmentation as ONE random transform applied to inputs and pre-training targets alike.
 
 4DMOS / SegContrast style: a rotation about z, random flips of x and/or y, a global scale and a
-small per-point jitter of the *input* points. The linear part ``A = s * R_z * F`` (3x3) is applied
-to every position (input points, sample positions, sensor origins) and ``R_z * F`` to every
-direction (beam directions stay unit vectors; distances along them scale by ``s``). Jitter is only
-ever added to input points, never to targets, so a target that sits on a hit point before the
-augmentation sits on the same (un-jittered) hit point after it.
+small per-point jitter of the *input* points; optionally (the TOP authors' and 4DMOS's code) a
+small rotation perturbation about x, y and z (each angle ``N(0, sigma)`` clipped to ``+-clip``)
+and a global shift ``U(-shift, shift)`` per axis. The affine map ``x -> A x + t`` with
+``A = s * R_z * R_p * F`` (3x3) is applied to every position (input points, sample positions,
+sensor origins) and ``R_z * R_p * F`` to every direction (beam directions stay unit vectors;
+distances along them scale by ``s``). Jitter is only ever added to input points, never to
+targets, so a target that sits on a hit point before the augmentation sits on the same
+(un-jittered) hit point after it. With both options off (the default) no random number is drawn
+for them, so every earlier seeded run is unchanged.
 
 Pure numpy, no torch: usable inside data-loader workers.
 """
@@ -27,16 +31,21 @@ class AugmentConfig:
     scale: tuple[float, float] = (0.95, 1.05)
     jitter_sigma: float = 0.01  # m, Gaussian per input point
     jitter_clip: float = 0.05  # m
+    perturb_sigma: float = 0.0  # rad, Gaussian angle about each of x, y, z (authors: 0.06)
+    perturb_clip: float = 0.18  # rad
+    shift: float = 0.0  # m, uniform global shift per axis in [-shift, shift] (authors: 0.1)
 
 
 @dataclass(frozen=True)
 class Augmentation:
-    """One sampled transform. ``rotation`` (3,3) is R_z @ F (orthogonal), ``scale`` a scalar."""
+    """One sampled transform. ``rotation`` (3,3) is R_z @ R_p @ F (orthogonal), ``scale`` a
+    scalar, ``translation`` (3,) the global shift (None: none)."""
 
     rotation: np.ndarray
     scale: float
     jitter_sigma: float = 0.0
     jitter_clip: float = 0.0
+    translation: np.ndarray | None = None
 
     @staticmethod
     def identity() -> Augmentation:
@@ -53,11 +62,21 @@ class Augmentation:
         if cfg.flip:
             flip[:2] = np.where(rng.random(2) < 0.5, -1.0, 1.0)
         scale = float(rng.uniform(*cfg.scale))
+        rot = rz
+        if cfg.perturb_sigma > 0:
+            ang = np.clip(
+                rng.normal(0.0, cfg.perturb_sigma, 3), -cfg.perturb_clip, cfg.perturb_clip
+            )
+            rot = rz @ _rotation_zyx(ang)
+        shift = None
+        if cfg.shift > 0:
+            shift = rng.uniform(-cfg.shift, cfg.shift, 3)
         return Augmentation(
-            rotation=rz @ np.diag(flip),
+            rotation=rot @ np.diag(flip),
             scale=scale,
             jitter_sigma=cfg.jitter_sigma,
             jitter_clip=cfg.jitter_clip,
+            translation=shift,
         )
 
     @property
@@ -67,7 +86,17 @@ class Augmentation:
 
     def positions(self, xyz: np.ndarray) -> np.ndarray:
         """(K, 3) -> (K, 3): positions (targets, origins) without jitter; keeps the dtype."""
-        return (np.asarray(xyz) @ self.linear.T).astype(np.asarray(xyz).dtype, copy=False)
+        out = np.asarray(xyz) @ self.linear.T
+        if self.translation is not None:
+            out = out + self.translation
+        return out.astype(np.asarray(xyz).dtype, copy=False)
+
+    def along(self, directions: np.ndarray, distances: np.ndarray) -> np.ndarray:
+        """(K, 3) positions at ``distances`` (K,) along the current sensor's beams with the
+        *augmented* unit ``directions`` (K, 3): ``t + d * s * distance`` (the current sensor sits
+        at the frame origin before augmentation)."""
+        out = np.asarray(directions) * self.distances(distances)[:, None]
+        return out if self.translation is None else out + self.translation
 
     def directions(self, d: np.ndarray) -> np.ndarray:
         """(K, 3) -> (K, 3): unit directions (rotation and flips only)."""
@@ -84,3 +113,12 @@ class Augmentation:
             noise = rng.normal(0.0, self.jitter_sigma, size=out.shape)
             out = out + np.clip(noise, -self.jitter_clip, self.jitter_clip).astype(out.dtype)
         return out
+
+
+def _rotation_zyx(angles: np.ndarray) -> np.ndarray:
+    """(3, 3) ``R_z(c) @ R_y(b) @ R_x(a)`` of ``angles`` = (a, b, c) rad about x, y, z."""
+    a, b, c = angles
+    rx = np.array([[1.0, 0.0, 0.0], [0.0, np.cos(a), -np.sin(a)], [0.0, np.sin(a), np.cos(a)]])
+    ry = np.array([[np.cos(b), 0.0, np.sin(b)], [0.0, 1.0, 0.0], [-np.sin(b), 0.0, np.cos(b)]])
+    rz = np.array([[np.cos(c), -np.sin(c), 0.0], [np.sin(c), np.cos(c), 0.0], [0.0, 0.0, 1.0]])
+    return rz @ ry @ rx

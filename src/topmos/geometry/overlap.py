@@ -9,7 +9,10 @@ origin is ``a`` (both scans' points already transformed into this frame).
   Adjacent beam ``j``: ``d_j = (p_j - a) / |p_j - a|``, ``r_j = |p_j - a|``.
   ``theta`` is the beam divergence (rad), ``lambda_occ`` the occupied-confidence cut-off (0.9).
 * **Coplanarity**: a pair is coplanar iff ``|n_i . d_j| <= sin(theta/2)`` with
-  ``n_i = normalize(d_i x a)`` (the paper's ``|theta_ij| <= theta_dvg/2``).
+  ``n_i = normalize(d_i x a)`` (the paper's ``|theta_ij| <= theta_dvg/2``). ``normal=
+  "unnormalised"`` takes the paper's formula literally, ``n_i = d_i x a/|a|`` (length
+  ``rho_i = |d_i x a/|a||``, as the TOP authors' code): the test then admits ``1/rho_i`` times
+  wider tilts; the search below runs per group of current beams with ``rho_i`` within a factor 2.
 * ``alpha = arccos(d_i . d_j)``. **Scenario 1** iff ``alpha > theta``, else **scenario 2**.
 * With ``m = d_i x d_j``: the distance along the current beam of the centre-line intersection
   is ``s_q = ((a x d_j) . m) / |m|^2``.
@@ -180,6 +183,7 @@ def temporal_overlap(
     min_confidence: float = 0.1,
     chunk_size: int = 1 << 20,
     sort: bool = True,
+    normal: str = "unit",
 ) -> OverlapSamples:
     """Temporal overlapping samples of one current scan against one adjacent scan.
 
@@ -190,11 +194,13 @@ def temporal_overlap(
     chunk_size: candidate pairs processed at once (bounds the memory; not the result).
     sort: sort the output (the default, and the documented order). ``False`` skips the sort
         (a deterministic but unspecified order), for callers that subsample first.
+    normal: ``"unit"`` (``n_i`` normalised) or ``"unnormalised"`` (the paper's literal formula).
 
     Returns the samples (see the module docstring for every convention), sorted by
     (beam_index, adjacent_index, distance).
     """
     b, theta = _prepare(current_points, adjacent_points, adjacent_origin, beam_divergence)
+    _check_normal(normal)
     if not 0.0 < lambda_occ <= 1.0 or not 0.0 < min_confidence <= 1.0:
         raise ValueError(
             f"temporal_overlap: lambda_occ ({lambda_occ}) and min_confidence ({min_confidence}) "
@@ -211,7 +217,7 @@ def temporal_overlap(
     if np.linalg.norm(b.a) < STATIC_BASELINE:
         parts = _static_samples(b, theta, labeller, chunk_size)
     else:
-        parts = _moving_samples(b, theta, labeller, chunk_size)
+        parts = _moving_samples(b, theta, labeller, chunk_size, normal=normal)
     return _assemble(parts, len(np.asarray(adjacent_points)), sort)
 
 
@@ -222,6 +228,7 @@ def coplanar_pairs(
     beam_divergence: float,
     chunk_size: int = 1 << 20,
     sort: bool = True,
+    normal: str = "unit",
 ) -> tuple[np.ndarray, np.ndarray]:
     """The beam pairs that :func:`temporal_overlap` samples, before any sample filter.
 
@@ -231,13 +238,14 @@ def coplanar_pairs(
     (beam_index, adjacent_index) (unless ``sort=False``). Same inputs as :func:`temporal_overlap`.
     """
     b, theta = _prepare(current_points, adjacent_points, adjacent_origin, beam_divergence)
+    _check_normal(normal)
     if b is None:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     labeller = _Labeller(0.9, 1.0, 0.1)  # unused for pairs
     if np.linalg.norm(b.a) < STATIC_BASELINE:
         parts = _static_samples(b, theta, labeller, chunk_size, pairs_only=True)
     else:
-        parts = _moving_samples(b, theta, labeller, chunk_size, pairs_only=True)
+        parts = _moving_samples(b, theta, labeller, chunk_size, pairs_only=True, normal=normal)
     if not parts:
         return np.zeros(0, np.int64), np.zeros(0, np.int64)
     i = np.concatenate([p[0] for p in parts]).astype(np.int64)
@@ -386,9 +394,43 @@ def _scenario2_samples(
     return parts
 
 
-def _moving_samples(
-    b: _Beams, theta: float, labeller: _Labeller, chunk_size: int, pairs_only: bool = False
+def _check_normal(normal: str) -> None:
+    if normal not in ("unit", "unnormalised"):
+        raise ValueError(
+            f"temporal_overlap: normal must be 'unit' or 'unnormalised', got {normal!r}"
+        )
+
+
+def _unnormalised_groups(
+    b: _Beams, theta: float, labeller: _Labeller, chunk_size: int, pairs_only: bool
 ) -> list[_Part]:
+    """The literal normal ``d_i x a/|a|`` (length ``rho_i``): the pencil window widens by
+    ``1/rho_i``, so current beams with ``rho_i`` in ``(2^-(g+1), 2^-g]`` are searched together
+    with the group's floor in the window (candidates stay within ~2x the pairs)."""
+    rho = np.linalg.norm(np.cross(b.d_i, b.a / np.linalg.norm(b.a)), axis=1)
+    level = np.floor(-np.log2(np.maximum(rho, 1e-300)))
+    parts: list[_Part] = []
+    for g in np.unique(level):
+        sel = np.flatnonzero(level == g)
+        sub = _Beams(b.d_i[sel], b.r_i[sel], b.idx_i[sel], b.d_j, b.r_j, b.p_j, b.idx_j, b.a)
+        floor = 0.5 ** (g + 1) * (1.0 - 1e-9)  # below every rho of the group, with slack
+        parts += _moving_samples(
+            sub, theta, labeller, chunk_size, pairs_only, "unnormalised", floor
+        )
+    return parts
+
+
+def _moving_samples(
+    b: _Beams,
+    theta: float,
+    labeller: _Labeller,
+    chunk_size: int,
+    pairs_only: bool = False,
+    normal: str = "unit",
+    rho_floor: float | None = None,
+) -> list[_Part]:
+    if normal == "unnormalised" and rho_floor is None:
+        return _unnormalised_groups(b, theta, labeller, chunk_size, pairs_only)
     a = b.a
     a_norm = float(np.linalg.norm(a))
     a_hat = a / a_norm
@@ -414,7 +456,8 @@ def _moving_samples(
     rho_j = np.hypot(x_j, y_j)
     psi_j = np.mod(np.arctan2(y_j, x_j) - np.pi / 2.0, np.pi)
     with np.errstate(divide="ignore"):
-        ratio = np.minimum(1.0, (sin_half + BOUND_SLACK) / rho_j)
+        # unnormalised normal: |n_i . d_j| = rho_i rho_j |sin|, rho_i >= rho_floor in the group
+        ratio = np.minimum(1.0, (sin_half + BOUND_SLACK) / (rho_j * (rho_floor or 1.0)))
     half = np.arcsin(ratio) + WINDOW_SLACK
     full = half >= np.pi / 2.0
     lo = np.searchsorted(psi_ext, psi_j - half, side="left")
@@ -426,7 +469,9 @@ def _moving_samples(
     # tiled three times to match psi_ext.
     cur_ext = np.tile(cur_sorted, 3)
     ue, ve, ale = (np.tile(x[cur_sorted], 3) for x in (u_i, v_i, al_i))
-    tol_e = np.tile(sin_half * rho_i[cur_sorted], 3)  # |n_i . d_j| <= sin(theta/2), times rho_i
+    # |n_i . d_j| <= sin(theta/2), times rho_i for the unit normal; the literal one has |n_i| = rho_i
+    tol_i = sin_half * rho_i[cur_sorted] if normal == "unit" else np.full(N, sin_half)
+    tol_e = np.tile(tol_i, 3)
     cos_t = np.cos(theta)
     rmax = labeller.rmax
     w_cut = -np.log(labeller.wmin) + 1e-9  # w >= wmin <=> u - r_j <= -ln(wmin), with slack

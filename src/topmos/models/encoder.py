@@ -11,7 +11,9 @@ Layer plan, with ``stem`` = stem width and ``p0..p7`` the channel plan:
   (p5 -> p6) ++ p0 -> p6, (p6 -> p7) ++ stem -> p7                                      (stride 8..1)
 * final ``nn.Linear(p7, out_dim)`` (the 1x1 conv to d = 128 features), with bias.
 
-Convs have no bias (as MinkowskiEngine's default in 4DMOS); BN follows every conv.
+Convs have no bias (as MinkowskiEngine's default in 4DMOS); BN follows every conv. The TOP authors'
+kernels are options: ``stem_time_kernel: 5`` (a 5^4 stem) and ``updown_time_kernel: 2`` (2^4
+down / up convs, still stride (2, 2, 2, 1)).
 
 ``state_dict`` conventions: the encoder's own ``state_dict()`` holds only encoder weights; the keys
 and shapes are identical for both engines (conv weights are KRSC ``[C_out, k0..k3, C_in]``), so a
@@ -75,7 +77,13 @@ class SparseUNet4D(nn.Module):
         eng, mom = self.engine, cfg.bn_momentum
         stem, p = cfg.channels()
         self.stem = nn.Sequential(
-            E.SubMConv4d(cfg.in_channels, stem, (5, 5, 5, 1), indice_key="stem", engine=eng),
+            E.SubMConv4d(
+                cfg.in_channels,
+                stem,
+                (5, 5, 5, cfg.stem_time_kernel),
+                indice_key="stem",
+                engine=eng,
+            ),
             E.SparseBatchNorm(stem, momentum=mom),
             E.SparseReLU(),
         )
@@ -87,7 +95,13 @@ class SparseUNet4D(nn.Module):
             c = down_in[lvl]
             self.down.append(
                 nn.Sequential(
-                    E.DownConv4d(c, c, indice_key=f"down{lvl + 1}", engine=eng),
+                    E.DownConv4d(
+                        c,
+                        c,
+                        indice_key=f"down{lvl + 1}",
+                        engine=eng,
+                        time_kernel=cfg.updown_time_kernel,
+                    ),
                     E.SparseBatchNorm(c, momentum=mom),
                     E.SparseReLU(),
                 )
@@ -102,7 +116,13 @@ class SparseUNet4D(nn.Module):
             lvl = LEVELS - j  # transposed conv of down level `lvl`, back to level lvl - 1
             self.up.append(
                 nn.Sequential(
-                    E.UpConv4d(up_in[j], up_out[j], indice_key=f"down{lvl}", engine=eng),
+                    E.UpConv4d(
+                        up_in[j],
+                        up_out[j],
+                        indice_key=f"down{lvl}",
+                        engine=eng,
+                        time_kernel=cfg.updown_time_kernel,
+                    ),
                     E.SparseBatchNorm(up_out[j], momentum=mom),
                     E.SparseReLU(),
                 )
@@ -124,8 +144,9 @@ class SparseUNet4D(nn.Module):
             dtype=self.final.weight.dtype,
         )
 
-    def forward_voxels(self, voxels: Voxels) -> Tensor:
-        """(V, out_dim) features of the voxels (rows as ``voxels.indices``)."""
+    def forward_voxels(self, voxels: Voxels, final: bool = True) -> Tensor:
+        """(V, out_dim) features of the voxels (rows as ``voxels.indices``); ``final=False``: the
+        last block's (V, p7) features, before the final 1x1 layer."""
         x = E.make_sparse_tensor(
             voxels.features.to(self.final.weight.dtype),
             voxels.indices,
@@ -141,7 +162,7 @@ class SparseUNet4D(nn.Module):
         for j, (up, block) in enumerate(zip(self.up, self.up_blocks, strict=True)):
             x = up(x)
             x = block(E.sparse_cat(x, skips[LEVELS - 1 - j]))
-        return self.final(x.features)
+        return self.final(x.features) if final else x.features
 
     # -- point level -------------------------------------------------------------------------
     def forward(self, points: Tensor, time_index: Tensor, batch_index: Tensor) -> Tensor:

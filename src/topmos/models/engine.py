@@ -4,7 +4,10 @@ Layers (all take and return a sparse tensor with ``.features`` (N, C), ``.indice
 ``[b, x, y, z, t]`` and ``.replace_feature``):
 
 * :class:`SubMConv4d`  - submanifold conv, output sites = input sites (3^4, (5, 5, 5, 1), ...).
-* :class:`DownConv4d`  - strided conv, kernel = stride = (2, 2, 2, 1).
+* :class:`DownConv4d`  - strided conv, kernel = stride = (2, 2, 2, 1); ``time_kernel=2`` gives the
+  TOP authors' 2^4 kernel (stride still (2, 2, 2, 1), MinkowskiEngine's even-kernel offsets
+  ``[0, 1]`` in t, output sites unchanged), computed by kernel maps on either engine (spconv's
+  dense-conv rule would give other output sites).
 * :class:`UpConv4d`    - the transposed ("inverse") conv of a :class:`DownConv4d` with the same
   ``indice_key``: returns the finer level's sites in their original order.
 * :class:`SparseBatchNorm`, :class:`SparseReLU`, :class:`Linear1x1` (1x1 conv as ``nn.Linear``),
@@ -130,25 +133,50 @@ class _TorchSubM(_Conv):
         return x.replace_feature(self._add_bias(sparse_conv(x.features, self.weight, kmap)))
 
 
-class _TorchDown(_Conv):
-    def __init__(self, cin: int, cout: int, bias: bool, key: str):
-        super().__init__(cin, cout, DOWN_STRIDE, bias)
-        self.indice_key = key
+def _down_kernel(time_kernel: int) -> tuple[int, int, int, int]:
+    return (*DOWN_STRIDE[:3], time_kernel)  # type: ignore[return-value]
 
-    def forward(self, x: TorchSparseTensor) -> TorchSparseTensor:
-        kmap, coarse, shape = down_kernel_map(x.indices, x.spatial_shape, DOWN_STRIDE)
-        x.maps[f"down:{self.indice_key}"] = (kmap, x.indices, x.spatial_shape)
+
+def _map_store(x: Any) -> dict:
+    """The kernel-map cache of a sparse tensor of either engine (shared by derived tensors)."""
+    return x.maps if isinstance(x, TorchSparseTensor) else x.indice_dict
+
+
+def _with_sites(x: Any, features: Tensor, indices: Tensor, shape: list[int]) -> Any:
+    """A sparse tensor of ``x``'s engine on other sites, sharing ``x``'s map cache."""
+    if isinstance(x, TorchSparseTensor):
+        return TorchSparseTensor(features, indices, shape, x.batch_size, x.maps)
+    import spconv.pytorch as spconv
+
+    return spconv.SparseConvTensor(
+        features, indices.int(), shape, x.batch_size, indice_dict=x.indice_dict
+    )
+
+
+class _TorchDown(_Conv):
+    """Strided conv by kernel maps: the torch engine, and either engine with ``time_kernel=2``."""
+
+    def __init__(self, cin: int, cout: int, bias: bool, key: str, time_kernel: int = 1):
+        super().__init__(cin, cout, _down_kernel(time_kernel), bias)
+        self.indice_key = key
+        self.time_kernel = time_kernel
+
+    def forward(self, x: Any) -> Any:
+        kmap, coarse, shape = down_kernel_map(
+            x.indices, x.spatial_shape, DOWN_STRIDE, self.time_kernel
+        )
+        _map_store(x)[f"down:{self.indice_key}"] = (kmap, x.indices, x.spatial_shape)
         feats = self._add_bias(sparse_conv(x.features, self.weight, kmap))
-        return TorchSparseTensor(feats, coarse, shape, x.batch_size, x.maps)
+        return _with_sites(x, feats, coarse, shape)
 
 
 class _TorchUp(_Conv):
-    def __init__(self, cin: int, cout: int, bias: bool, key: str):
-        super().__init__(cin, cout, DOWN_STRIDE, bias)
+    def __init__(self, cin: int, cout: int, bias: bool, key: str, time_kernel: int = 1):
+        super().__init__(cin, cout, _down_kernel(time_kernel), bias)
         self.indice_key = key
 
-    def forward(self, x: TorchSparseTensor) -> TorchSparseTensor:
-        entry = x.maps.get(f"down:{self.indice_key}")
+    def forward(self, x: Any) -> Any:
+        entry = _map_store(x).get(f"down:{self.indice_key}")
         if entry is None:
             raise KeyError(
                 f"UpConv4d: no DownConv4d with indice_key {self.indice_key!r} ran before"
@@ -161,7 +189,7 @@ class _TorchUp(_Conv):
             )
         tmap = kmap.transposed(fine_indices.shape[0])
         feats = self._add_bias(sparse_conv(x.features, self.weight, tmap))
-        return TorchSparseTensor(feats, fine_indices, fine_shape, x.batch_size, x.maps)
+        return _with_sites(x, feats, fine_indices, fine_shape)
 
 
 def SubMConv4d(
@@ -184,9 +212,18 @@ def SubMConv4d(
 
 
 def DownConv4d(
-    cin: int, cout: int, *, indice_key: str, engine: str = "auto", bias: bool = False
+    cin: int,
+    cout: int,
+    *,
+    indice_key: str,
+    engine: str = "auto",
+    bias: bool = False,
+    time_kernel: int = 1,
 ) -> nn.Module:
-    """Strided 4D conv with kernel = stride = (2, 2, 2, 1): halves x, y, z; keeps t."""
+    """Strided 4D conv with kernel = stride = (2, 2, 2, 1): halves x, y, z; keeps t.
+    ``time_kernel=2``: kernel (2, 2, 2, 2), also reading t + 1 (module docstring)."""
+    if time_kernel != 1:
+        return _TorchDown(cin, cout, bias, indice_key, time_kernel)
     if resolve_engine(engine) == "spconv":
         import spconv.pytorch as spconv
 
@@ -197,9 +234,18 @@ def DownConv4d(
 
 
 def UpConv4d(
-    cin: int, cout: int, *, indice_key: str, engine: str = "auto", bias: bool = False
+    cin: int,
+    cout: int,
+    *,
+    indice_key: str,
+    engine: str = "auto",
+    bias: bool = False,
+    time_kernel: int = 1,
 ) -> nn.Module:
-    """Transposed conv of the :func:`DownConv4d` with the same ``indice_key`` (back to its sites)."""
+    """Transposed conv of the :func:`DownConv4d` with the same ``indice_key`` (back to its sites);
+    ``time_kernel`` must be that conv's."""
+    if time_kernel != 1:
+        return _TorchUp(cin, cout, bias, indice_key, time_kernel)
     if resolve_engine(engine) == "spconv":
         import spconv.pytorch as spconv
 

@@ -49,12 +49,20 @@ class MOSNet(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = encoder if isinstance(encoder, SparseUNet4D) else SparseUNet4D(encoder)
-        self.head = MOSHead(self.encoder.config.out_dim, head)
+        head = head or MOSHeadConfig()
+        self.on_final = head.on == "features"
+        in_dim = self.encoder.config.out_dim
+        if not self.on_final:
+            # the TOP authors' head: a fresh layer on the last block, the pre-trained 1x1 final
+            # layer bypassed (frozen, so DDP and the optimiser leave it alone)
+            in_dim = self.encoder.config.channels()[1][7]
+            self.encoder.final.requires_grad_(False)
+        self.head = MOSHead(in_dim, head)
 
     def forward(
         self, points: Tensor, time_index: Tensor, batch_index: Tensor, current_index: Tensor
     ) -> Tensor:
         vox = self.encoder.voxelize(points, time_index, batch_index)
-        feats = self.encoder.forward_voxels(vox)  # (V, d)
+        feats = self.encoder.forward_voxels(vox, final=self.on_final)  # (V, d) or (V, p7)
         rows = vox.point_to_voxel.index_select(0, current_index.long())
         return self.head(feats.index_select(0, rows))

@@ -159,12 +159,16 @@ def subm_kernel_map(
 
 
 def down_kernel_map(
-    indices: Tensor, spatial_shape: Sequence[int], stride: Sequence[int]
+    indices: Tensor, spatial_shape: Sequence[int], stride: Sequence[int], time_kernel: int = 1
 ) -> tuple[KernelMap, Tensor, list[int]]:
     """Map of a conv with kernel = stride (e.g. (2, 2, 2, 1)): each input feeds exactly one output.
 
     Returns the map, the coarse ``[b, x, y, z, t]`` indices (N_out, 5) (same dtype as ``indices``,
     sorted by key) and the coarse spatial shape (dense-conv formula ``floor((S - k) / s) + 1``).
+
+    ``time_kernel=2`` (stride 1 in t): the kernel is (s0, s1, s2, 2) as MinkowskiEngine's even
+    kernels, offsets ``[0, 1]`` in t: the output at time t also reads the inputs at t + 1 (kernel
+    index ``2 k + 1``); the output sites stay the coarse sites of the inputs.
     """
     device = indices.device
     st = torch.tensor(list(stride), dtype=torch.int64, device=device)
@@ -192,6 +196,27 @@ def down_kernel_map(
     out_sorted = inverse[order]
     in_idx = list(torch.split(in_sorted, counts))
     out_idx = list(torch.split(out_sorted, counts))
+    if time_kernel == 2:
+        if int(stride[-1]) != 1:
+            raise ValueError(f"time_kernel 2 needs stride 1 in t, got stride {tuple(stride)}")
+        # offset +1 in t: input at t feeds the output site (its coarse xyz, t - 1) if that exists
+        prev = coarse.clone()
+        prev[:, -1] -= 1
+        pkeys = linear_keys(prev, out_shape, pad=0)
+        pos = torch.searchsorted(ukeys, pkeys).clamp_(max=max(ukeys.numel() - 1, 0))
+        hit = (prev[:, -1] >= 0) & (ukeys[pos] == pkeys)
+        inputs = torch.arange(idx.shape[0], device=device)
+        in_idx2, out_idx2 = [], []
+        for k in range(num_k):  # kernel index (x, y, z, t) in C-order: 2 k + dt
+            sel = order[kidx[order] == k]
+            in_idx2.append(inputs[sel])
+            out_idx2.append(inverse[sel])
+            sel1 = sel[hit[sel]]
+            in_idx2.append(inputs[sel1])
+            out_idx2.append(pos[sel1])
+        in_idx, out_idx = in_idx2, out_idx2
+    elif time_kernel != 1:
+        raise ValueError(f"time_kernel must be 1 or 2, got {time_kernel}")
     return KernelMap(in_idx, out_idx, int(ukeys.numel())), out_indices, out_shape
 
 

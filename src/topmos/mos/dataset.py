@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from topmos.config import DataSettings
+from topmos.config import DataSettings, SampleWindow
 from topmos.data.objects import object_index_from_scan
 from topmos.data.sample import KeyframeSamples, resolve_window
 from topmos.data.scan import Sequence
@@ -31,15 +31,37 @@ from topmos.models.batch import collate_inputs
 
 
 def sample_keyframes(
-    sequences: list[Sequence], max_scans: int | None, seed: int, salt: int = 0
+    sequences: list[Sequence],
+    max_scans: int | None,
+    seed: int,
+    salt: int = 0,
+    window: SampleWindow | None = None,
+    keys: list[tuple[int, int]] | None = None,
 ) -> list[tuple[int, int]]:
-    """All (sequence position, scan index) pairs, or a seeded sorted subset of ``max_scans``."""
-    keys = [(s, k) for s, seq in enumerate(sequences) for k in range(len(seq))]
+    """The (sequence position, scan index) pairs to use, or a seeded sorted subset of ``max_scans``.
+
+    The pairs are ``keys`` when given, else every scan, or with ``window`` its keyframes
+    (:meth:`SampleWindow.keyframes`: with ``full_window`` only scans with all ``n_input`` input
+    scans; MOS windows have no adjacent scans).
+    """
+    if keys is None:
+        keys = [
+            (s, k)
+            for s, seq in enumerate(sequences)
+            for k in (window.keyframes(len(seq)) if window is not None else range(len(seq)))
+        ]
     if max_scans is not None and len(keys) > max_scans:
         rng = np.random.default_rng([seed, 13, salt])
         pick = np.sort(rng.choice(len(keys), max_scans, replace=False))
         keys = [keys[i] for i in pick]
     return keys
+
+
+def excluded_scans(sequences: list[Sequence], window: SampleWindow) -> int:
+    """How many scans of ``sequences`` are not keyframes of ``window`` (with ``full_window``: the
+    scans that lack some of the ``n_input`` input scans, the first ``(n_input - 1) * stride`` of
+    each sequence)."""
+    return sum(len(seq) - len(window.keyframes(len(seq))) for seq in sequences)
 
 
 class MOSDataset(KeyframeSamples, Dataset):

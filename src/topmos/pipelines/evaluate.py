@@ -32,7 +32,7 @@ from topmos.evaluation.predictions import PredictionWriter, write_npy_prediction
 from topmos.io import atomic_write
 from topmos.models.mos_head import MOSNet
 from topmos.mos.checkpoint import load_mos_checkpoint
-from topmos.mos.dataset import sample_keyframes
+from topmos.mos.dataset import excluded_scans, sample_keyframes
 from topmos.mos.evaluate import evaluate_model, resolve_device
 from topmos.viz.mos import plot_mos_bev
 
@@ -49,6 +49,8 @@ class EvaluationResult:
     sequences: list[str]
     num_scans: int
     seconds: float
+    excluded_scans: int = 0  # labelled scans of the split left out (no full input window)
+    excluded_reason: str = ""
     json_path: Path | None = None
     predictions: list[Path] = field(default_factory=list)
     pictures: list[Path] = field(default_factory=list)
@@ -146,13 +148,17 @@ def evaluate_checkpoint(
     console: Any = None,
     net: MOSNet | None = None,
     config: Any = None,
+    all_scans: bool = False,
 ) -> EvaluationResult:
     """Evaluate a ``topmos finetune`` checkpoint on ``split`` of the dataset at ``data_path``.
 
     split: None = :func:`resolve_test_split`. out_dir: where ``metrics.json``, ``predictions/`` and
     ``pictures/`` go (None: nothing written; predictions and pictures need it). max_scans: a
     seeded subset of the split's scans (smoke runs). ``net``/``config`` skip loading (already
-    loaded by the caller).
+    loaded by the caller). With the checkpoint's ``data.window.full_window`` (the default) only
+    scans with all ``n_input`` input scans are evaluated and the others are counted in
+    ``excluded_scans``; ``all_scans`` evaluates every scan, the first ones of a sequence with the
+    history they have (fewer input scans, as 4DMOS), e.g. for a benchmark submission.
     """
     checkpoint = Path(checkpoint)
     if net is None or config is None:
@@ -166,7 +172,17 @@ def evaluate_checkpoint(
     if (write_predictions or pictures > 0) and out_dir is None:
         raise ValueError("writing predictions or pictures needs an output folder (--out)")
     out = Path(out_dir) if out_dir is not None else None
-    keyframes = sample_keyframes(sequences, max_scans, config.train.seed, salt=2)
+    window = data.window.for_inputs()
+    if all_scans:
+        window = window.model_copy(update={"full_window": False})
+    excluded = excluded_scans(sequences, window)
+    reason = (
+        f"fewer than {window.n_input} input scans at stride {window.stride} (the first "
+        f"{(window.n_input - 1) * window.stride} of each sequence); --all-scans evaluates them"
+        if excluded
+        else ""
+    )
+    keyframes = sample_keyframes(sequences, max_scans, config.train.seed, 2, window)
     keys = [(sequences[s].name, k) for s, k in keyframes]
     wanted = picture_keys(keys, pictures)
     writer = None
@@ -196,6 +212,8 @@ def evaluate_checkpoint(
         sequences=[s.name for s in sequences],
         num_scans=n,
         seconds=seconds,
+        excluded_scans=excluded,
+        excluded_reason=reason,
         predictions=list(writer.written) if writer is not None else [],
     )
     if out is not None:
@@ -213,6 +231,9 @@ def evaluate_checkpoint(
                     "sequences": result.sequences,
                     "num_scans": n,
                     "max_scans": max_scans,
+                    "all_scans": all_scans,
+                    "excluded_scans": excluded,
+                    "excluded_reason": reason,
                     "threshold": config.loss.threshold,
                     "seconds": seconds,
                     "predictions": str(out / "predictions") if writer is not None else None,

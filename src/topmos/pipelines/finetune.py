@@ -4,8 +4,9 @@ checkpoints.
 Protocol:
 
 1. The training split's sequences are partitioned with ``fewshot.seed`` into a validation set and
-   a pool; ``fewshot.fraction`` of the pool is the labelled subset
-   (:func:`~topmos.training.fewshot.select_fewshot`). Both lists are printed and saved.
+   a pool; the labelled subset is drawn from the pool, ``fewshot.fraction`` of the training
+   split's (or pool's) sequences or scans (:func:`~topmos.training.fewshot.select_fewshot`). The
+   lists and the sequence and scan shares obtained are printed and saved.
 2.-4. :func:`topmos.training.finetune.fit_mos`: initialise the encoder, train, keep a best
    checkpoint per selection metric (the run folder is described there).
 5. The test split is evaluated with both selected checkpoints
@@ -41,8 +42,16 @@ def fewshot_sequences(
             raise ValueError(f"{data_path}: validation split {fs.val_split!r} has no sequences")
         val_named = [s.name for s in val_seqs]
         by_name.update({s.name: s for s in val_seqs})
+    window = config.data.window.for_inputs()
     split = select_fewshot(
-        [s.name for s in train_seqs], fs.fraction, fs.seed, fs.val_fraction, val_named
+        [s.name for s in train_seqs],
+        fs.fraction,
+        fs.seed,
+        fs.val_fraction,
+        val_named,
+        unit=fs.unit,
+        fraction_of=fs.fraction_of,
+        keyframes={s.name: window.keyframes(len(s)) for s in train_seqs},
     )
     return split, [by_name[n] for n in split.train], [by_name[n] for n in split.val]
 

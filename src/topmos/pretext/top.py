@@ -19,7 +19,7 @@ sample; free / occupied / unknown logits):
 switched off for the ablation (``use_overlap`` / ``use_recon``).
 
 Augmentation: the targets get the sample's one transform ``aug``: positions are
-``aug.directions(d_i) * aug.distances(s)``, i.e. the same rotation, flips and scale as the input
+``aug.along(aug.directions(d_i), s)``, i.e. the same rotation, flips, scale and shift as the input
 points (the input jitter is not applied to targets). An occupied reconstruction sample at
 distance ``r_i`` therefore sits on the augmented (un-jittered) hit point.
 
@@ -172,7 +172,7 @@ class TOPTask(PretextTask):
             if cfg.max_overlap_samples is not None and len(keep) > cfg.max_overlap_samples:
                 keep = np.sort(rng.choice(keep, cfg.max_overlap_samples, replace=False))
             beam = ov["beam_index"][keep].astype(np.int64)
-            xyz = dirs_aug[beam] * aug.distances(ov["distance"][keep].astype(np.float64))[:, None]
+            xyz = aug.along(dirs_aug[beam], ov["distance"][keep].astype(np.float64))
             t = offsets[ov["slot"][keep]] if len(keep) else np.zeros(0, np.float32)
             out["overlap_xyzt"] = np.concatenate([xyz, t[:, None]], axis=1).astype(np.float32)
             out["overlap_beam"] = beam
@@ -188,7 +188,7 @@ class TOPTask(PretextTask):
             )
             beam = beams[rec.beam_index]
             label = rec.label
-            xyz = dirs_aug[beam] * aug.distances(rec.distance.astype(np.float64))[:, None]
+            xyz = aug.along(dirs_aug[beam], rec.distance.astype(np.float64))
             xyzt = np.concatenate([xyz, np.zeros((len(beam), 1))], axis=1)
             out["recon_xyzt"] = xyzt.astype(np.float32)
             out["recon_beam"] = beam.astype(np.int64)

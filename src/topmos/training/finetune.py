@@ -41,7 +41,7 @@ from topmos.data.scan import Sequence
 from topmos.evaluation.metrics import MOSReport
 from topmos.io import atomic_path, atomic_write
 from topmos.mos.checkpoint import init_encoder
-from topmos.mos.dataset import MOSCollate, MOSDataset, sample_keyframes
+from topmos.mos.dataset import MOSCollate, MOSDataset, excluded_scans, sample_keyframes
 from topmos.training.datamodule import EpochSampler, seed_worker
 from topmos.training.fewshot import FewShotSplit
 from topmos.training.mos_module import MOSModule
@@ -135,6 +135,16 @@ class BestCheckpoints(L.Callback):
         self.history = list(state_dict.get("history", []))
 
 
+def _excluded_reason(window: Any) -> str:
+    """Why the scans that are not keyframes of a MOS window are left out."""
+    if not window.full_window:
+        return "none excluded: full_window is off"
+    return (
+        f"fewer than {window.n_input} input scans at stride {window.stride}: the first "
+        f"{(window.n_input - 1) * window.stride} of each sequence (data.window.full_window)"
+    )
+
+
 def _num(x: float) -> float | None:
     return None if math.isnan(x) else float(x)
 
@@ -175,8 +185,19 @@ def fit_mos(
     tcfg = config.train
     acc, precision = prepare_run(tcfg, accelerator, devices)
 
-    train_keys = sample_keyframes(train_seqs, config.data.max_samples, tcfg.seed, salt=0)
-    val_keys = sample_keyframes(val_seqs, config.fewshot.val_max_scans, tcfg.seed, salt=1)
+    # with data.window.full_window only scans with all n_input input scans are used (as TOP)
+    window = config.data.window.for_inputs()
+    subset = None
+    if split.scans is not None:  # fewshot.unit scan: the drawn scans only
+        subset = [(s, k) for s, q in enumerate(train_seqs) for k in split.scans.get(q.name, [])]
+    train_keys = sample_keyframes(
+        train_seqs, config.data.max_samples, tcfg.seed, 0, window, keys=subset
+    )
+    val_keys = sample_keyframes(val_seqs, config.fewshot.val_max_scans, tcfg.seed, 1, window)
+    excluded = {
+        "train": excluded_scans(train_seqs, window),  # of the subset's sequences
+        "val": excluded_scans(val_seqs, window),
+    }
     module = MOSModule(config)
     init_kind = None
     if init is not None:
@@ -185,6 +206,8 @@ def fit_mos(
         **split.to_dict(),
         "train_scans": len(train_keys),
         "val_scans": len(val_keys),
+        "excluded_scans": excluded,
+        "excluded_reason": _excluded_reason(window),
         "init": str(init) if init is not None else None,
         "init_kind": init_kind,
         "data": str(data_path) if data_path is not None else None,
@@ -195,10 +218,16 @@ def fit_mos(
     console.print(
         f"[bold]finetune[/bold] \\[{config.profile}] -> {escape(str(run_dir))}\n"
         f"  init: {f'{init} ({init_kind}, encoder weights only)' if init else 'from scratch'}\n"
-        f"  few-shot: fraction {split.fraction:g} (seed {split.seed}) -> {len(split.train)} of "
-        f"{len(split.pool)} training sequences, {len(train_keys)} scans: {', '.join(split.train)}\n"
+        f"  few-shot: {split.describe()}: {', '.join(split.train)}; {len(train_keys)} training "
+        f"scans\n"
         f"  validation: {len(split.val)} sequences, {len(val_keys)} scans: {', '.join(split.val)}\n"
-        f"  encoder: plan {config.model.plan}, engine {module.net.encoder.engine}; "
+        + (
+            f"  not used: {excluded['train']} training and {excluded['val']} validation scans "
+            f"({_excluded_reason(window)})\n"
+            if excluded["train"] or excluded["val"]
+            else ""
+        )
+        + f"  encoder: plan {config.model.plan}, engine {module.net.encoder.engine}; "
         f"batch {tcfg.batch_size}, {tcfg.epochs} epochs, Adam lr {o.lr:g} x {o.lr_decay:g} "
         f"per {o.lr_decay_unit}, precision {precision}"
         + (f"\n  resuming from {ckpt_path}" if ckpt_path else ""),

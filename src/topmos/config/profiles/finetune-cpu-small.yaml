@@ -3,7 +3,7 @@
 # few hundred steps at 1e-4 barely move the head).
 model: {plan: tiny}
 data:
-  window: {n_past: 0, n_future: 0, full_window: false}
+  window: {n_past: 0, n_future: 0, full_window: true}
 fewshot: {val_max_scans: 16}
 optim: {lr: 1.0e-3}
 train:

@@ -44,6 +44,7 @@ def compute_entry(
             max_range=config.max_range,
             min_confidence=config.min_confidence,
             sort=False,  # the capped subset is sorted below
+            normal=config.coplanarity_normal,
         )
         parts.append((s, np.full(len(s), slot, np.uint8)))
     if parts:
