@@ -124,6 +124,41 @@ def test_config_profiles_and_errors():
         build("finetune", "paper", overrides=["optim.typo=1"])
     with pytest.raises(ConfigError, match="profile"):
         build("finetune", "gpu-huge")
+    # the protocol defaults: full windows, fractions of the training split's sequences, no ego box
+    w, fs = paper.data.window, paper.fewshot
+    assert (
+        w.full_window and w.ego_box is None and (fs.unit, fs.fraction_of) == ("sequence", "train")
+    )
+    # the options of the TOP authors' code all default to topmos' (= 4DMOS's) choice
+    assert paper.head.on == "features" and paper.optim.weight_decay == 0.0
+    assert (paper.model.stem_time_kernel, paper.model.updown_time_kernel) == (1, 1)
+    assert paper.augment.perturb_sigma == 0.0 and paper.augment.shift == 0.0
+
+
+def test_kitti_profile_is_the_papers_transfer_setting():
+    """Sec. 5.3 / appendix D: SemanticKITTI at 2 Hz (every 5th 10 Hz scan), batch 2, 300 epochs,
+    Adam 1e-4 x 0.99, random subsets of the training set's scans."""
+    kitti, paper = build("finetune", "kitti"), build("finetune", "paper")
+    assert kitti.profile == "kitti"
+    w = kitti.data.window
+    assert (w.stride, w.n_input, w.full_window, w.n_past, w.n_future) == (5, 6, True, 0, 0)
+    assert (kitti.train.epochs, kitti.train.batch_size) == (300, 2)
+    assert (kitti.optim.lr, kitti.optim.lr_decay) == (1e-4, 0.99)
+    assert (kitti.fewshot.unit, kitti.fewshot.fraction_of) == ("scan", "train")
+    # everything else is the paper profile's
+    same = {"data", "fewshot", "train", "profile"}
+    assert {k: v for k, v in kitti if k not in same} == {k: v for k, v in paper if k not in same}
+
+
+def test_weight_decay_reaches_adam_and_only_adam():
+    plain = MOSModule(small_config()).configure_optimizers()["optimizer"]
+    decayed = MOSModule(small_config("optim.weight_decay=1e-4")).configure_optimizers()["optimizer"]
+    assert plain.param_groups[0]["weight_decay"] == 0.0
+    assert decayed.param_groups[0]["weight_decay"] == 1e-4
+    assert isinstance(decayed, torch.optim.Adam)  # L2 in Adam, as torch's Adam (not AdamW)
+    assert {
+        k: v for k, v in plain.param_groups[0].items() if k not in ("params", "weight_decay")
+    } == {k: v for k, v in decayed.param_groups[0].items() if k not in ("params", "weight_decay")}
 
 
 @pytest.mark.parametrize("unit", ["epoch", "step"])

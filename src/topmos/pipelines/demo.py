@@ -59,7 +59,7 @@ class DemoSettings:
     test_scenes: int = 2
     keyframes: int = 16  # 2 Hz keyframes per scene (8 s)
     seed: int = 0
-    fraction: float = 0.2  # labelled fraction of the pool (at least one scene)
+    fraction: float = 0.2  # labelled fraction of the training scenes (at least one scene)
     pretrain_epochs: int = 3
     pretrain_samples: int = 16  # keyframes per pre-training epoch (seeded subset)
     finetune_epochs: int = 15
@@ -234,7 +234,7 @@ def run_demo(out: Path, settings: DemoSettings = DemoSettings(), console: Any = 
         comparison_table(
             reports,
             title=f"test split ({', '.join(test)}) [%]; labelled: {', '.join(labelled)} "
-            f"({s.fraction:g} of the pool)",
+            f"({s.fraction:g} of the training scenes)",
         )
     )
     if picture is not None:
