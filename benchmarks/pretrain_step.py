@@ -165,6 +165,7 @@ def prepare(args: argparse.Namespace, tmp: Path) -> tuple[Path, Path]:
         n_input=args.n_input,
         crop=PAPER_CROP,
         min_range=0.0,
+        ego_box="auto",  # as the pretrain profiles: the dataset's ego box
     )
     preprocess(open_dataset(root).sequences(None), cache, settings, progress=False)
     return root, cache

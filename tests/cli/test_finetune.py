@@ -30,6 +30,13 @@ def test_finetune_print_config_applies_fraction_and_seed(tmp_path):
     assert cfg["train"]["seed"] == 7 and cfg["optim"]["lr_decay_unit"] == "step"
     bad = runner.invoke(app, ["finetune", str(tmp_path), "--out", "x", "--fraction", "1.5"])
     assert bad.exit_code != 0 and "fraction" in bad.output
+    kitti = runner.invoke(
+        app, ["finetune", str(tmp_path), "--out", "x", "--profile", "kitti", "--print-config"]
+    )
+    assert kitti.exit_code == 0, kitti.output
+    k = yaml.safe_load(kitti.output)
+    assert k["data"]["window"]["stride"] == 5 and k["fewshot"]["unit"] == "scan"
+    assert (k["train"]["epochs"], k["train"]["batch_size"]) == (300, 2)
 
 
 def test_evaluate_and_predict_commands(tmp_path):
