@@ -65,6 +65,7 @@ def semseg_run(nus_semseg: Path, tmp_path_factory: pytest.TempPathFactory) -> Pa
         "model.voxel_size=0.2",
         "data.window.n_input=2",
         "data.window.crop=null",
+        "data.window.full_window=false",  # every scan of the short scenes (11 keyframes)
         "augment.enabled=false",
         "optim.lr=0.02",
         "train.epochs=90",
