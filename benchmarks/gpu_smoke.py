@@ -21,7 +21,7 @@ encoder-train   the encoder under fp16 autocast in train mode: forward + backwar
                 to fp32
 encoder-eval    the encoder under fp16 autocast in eval mode (Lightning's validation under
                 ``16-mixed``, spconv issue #563)
-encoder-cpu     the same weights on the CPU with the CUDA wheel (``evaluate --device cpu``)
+encoder-cpu     the same weights on the CPU with the CUDA wheel (``evaluate --accelerator cpu``)
 encoder-torch   whole-encoder parity of the two engines on CUDA (fp32, eval)
 pretrain-<m>    5 optimiser steps of TOP, ALSO, 4DOcc, UnO at ``16-mixed`` (paper settings, small
                 simulated data): finite losses, the metrics logged, peak memory

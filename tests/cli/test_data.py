@@ -31,21 +31,28 @@ def test_info_and_show(tmp_path):
     # moving objects by group: vehicle 1 (the driving car), cycle 0, human 1 (the walker)
     assert row[-3:] == ["1", "0", "1"]
     png = tmp_path / "s.png"
-    res = runner.invoke(app, ["show", str(tmp_path / "k"), str(png), "--seq", "8", "--scan", "1"])
+    res = runner.invoke(
+        app, ["show", str(tmp_path / "k"), str(png), "--sequence", "08", "--scan", "1"]
+    )
     assert res.exit_code == 0, res.output
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
-    res = runner.invoke(app, ["show", str(tmp_path / "k"), str(png), "--seq", "99"])
+    res = runner.invoke(app, ["show", str(tmp_path / "k"), str(png), "--seq", "99"])  # old name
     assert res.exit_code == 1 and "unknown sequence '99'" in res.output
+    res = runner.invoke(app, ["show", str(tmp_path / "k"), str(png), "--scan", "7"])
+    assert res.exit_code == 1 and "has 3 scans" in res.output
+    assert "--seq " not in runner.invoke(app, ["show", "--help"], terminal_width=200).output
 
 
 def test_labels_nuscenes_command_and_reuse(nus, tmp_path, monkeypatch):
     root, driving, _, _ = nus
     cache = tmp_path / "cache"
-    res = runner.invoke(
+    res = runner.invoke(app, ["labels", "nuscenes", str(root), "--out", str(cache)])
+    assert res.exit_code == 0, res.output  # the version is detected from the one v1.0-* folder
+    assert "moving" in res.output and "v1.0-mini" in res.output
+    again = runner.invoke(
         app, ["labels", "nuscenes", str(root), "--version", "v1.0-mini", "--cache", str(cache)]
     )
-    assert res.exit_code == 0, res.output
-    assert "moving" in res.output
+    assert again.exit_code == 0, again.output  # the old --cache spelling of --out
     assert (cache / "scene-0061.npz").is_file() and (cache / "stats.json").is_file()
     stats = build_label_cache(root, "v1.0-mini", cache, progress=False)
     expect_moving = sum(int((driving[i].mos == 1).sum()) for i in (0, 10, 20, 30))

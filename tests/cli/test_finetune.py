@@ -15,6 +15,23 @@ from topmos.training.mos_module import MOSModule
 runner = CliRunner()
 
 
+def test_training_commands_share_the_vocabulary(tmp_path):
+    """-o reader options and --devices/--num-nodes on both training commands; --help hides the
+    old spellings of the inference commands."""
+    for cmd in ("pretrain", "finetune"):
+        res = runner.invoke(
+            app,
+            [cmd, str(tmp_path), "--out", "x", "-o", "version=v1.0-trainval", "--print-config"],
+        )
+        assert res.exit_code == 0, res.output
+        assert yaml.safe_load(res.output)["data"]["options"] == {"version": "v1.0-trainval"}
+        text = runner.invoke(app, [cmd, "--help"], terminal_width=200).output
+        assert "--num-nodes" in text and "--devices" in text and "--option" in text
+    for cmd in ("evaluate", "predict"):
+        text = runner.invoke(app, [cmd, "--help"], terminal_width=200).output
+        assert "--accelerator" in text and "--option" in text and "--device " not in text
+
+
 def test_finetune_print_config_applies_fraction_and_seed(tmp_path):
     res = runner.invoke(
         app,
@@ -58,14 +75,28 @@ def test_evaluate_and_predict_commands(tmp_path):
         np.save(folder / f"{i:03d}.npy", scan.points)
         rows.append(" ".join(f"{v:.17g}" for v in scan.pose[:3].ravel()))
     (folder / "poses.txt").write_text("\n".join(rows) + "\n")
-    res = runner.invoke(app, ["predict", str(ckpt), str(folder), "--device", "cpu"])
+    res = runner.invoke(app, ["predict", str(ckpt), str(folder), "--accelerator", "cpu"])
     assert res.exit_code == 0, res.output
     assert "scans/s" in res.output and "wrote 3 masks" in res.output
-    assert sorted(p.name for p in (folder / "predictions").iterdir()) == [
-        "000.npy",
-        "001.npy",
-        "002.npy",
-    ]
+    names = ["000.npy", "001.npy", "002.npy"]
+    assert sorted(p.name for p in (folder / "predictions").iterdir()) == names
+    # --out leaves the scan folder alone; the old --device spelling still works (hidden)
+    out = tmp_path / "out"
+    res = runner.invoke(
+        app, ["predict", str(ckpt), str(folder), "--device", "cpu", "--out", str(out)]
+    )
+    assert res.exit_code == 0, res.output
+    assert sorted(p.name for p in (out / "scans" / "predictions").iterdir()) == names
+    for n in names:
+        assert np.array_equal(
+            np.load(out / "scans" / "predictions" / n), np.load(folder / "predictions" / n)
+        )
+    bad = runner.invoke(app, ["predict", str(ckpt), str(folder), "--accelerator", "tpu"])
+    assert bad.exit_code == 2 and "tpu" in bad.output
+    both = runner.invoke(
+        app, ["predict", str(ckpt), str(folder), "--accelerator", "cpu", "--device", "gpu"]
+    )
+    assert both.exit_code == 2 and "disagree" in both.output
     no_poses = tmp_path / "np"
     no_poses.mkdir()
     np.save(no_poses / "0.npy", seq[0].points)

@@ -58,3 +58,30 @@ def typed(**fields: Any) -> list[tuple[str, Any]]:
     """``(dotted key, value)`` overrides of the options a user gave (``None``: not given); the
     keyword ``a__b`` is the key ``a.b``."""
     return [(k.replace("__", "."), v) for k, v in fields.items() if v is not None]
+
+
+def alias(new: Any, old: Any, name: str, old_name: str, default: Any = None) -> Any:
+    """The value of option ``name``, or of its hidden old spelling ``old_name`` (kept for one
+    release); giving both different values (``new`` not its ``default``) is a usage error."""
+    if old is None:
+        return new
+    if new != default and new != old:
+        raise typer.BadParameter(f"{name} and its old spelling {old_name} disagree; give {name}")
+    return old
+
+
+def device_of(accelerator: str) -> str:
+    """``--accelerator cpu|gpu|auto`` (the training commands' word) as a torch device string for
+    inference (``gpu`` -> ``cuda``; ``cuda``/``cuda:N`` from the old ``--device`` pass through)."""
+    if accelerator == "gpu":
+        return "cuda"
+    if accelerator in ("cpu", "auto") or accelerator.startswith("cuda"):
+        return accelerator
+    raise typer.BadParameter(
+        f"unknown accelerator {accelerator!r}; use cpu, gpu or auto", param_hint="--accelerator"
+    )
+
+
+def data_options(pairs: list[str] | None) -> list[tuple[str, Any]]:
+    """``-o KEY=VALUE`` reader options of a training command as ``data.options.KEY`` overrides."""
+    return [(f"data.options.{k}", v) for k, v in reader_options(pairs).items()]

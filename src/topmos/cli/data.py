@@ -8,7 +8,7 @@ import typer
 from rich.console import Console
 from rich.table import Table
 
-from topmos.cli.app import app, fail, reader_options
+from topmos.cli.app import alias, app, fail, reader_options
 from topmos.data.classes import GROUPS
 from topmos.data.readers import DatasetError
 
@@ -54,19 +54,24 @@ def info(
 def show(
     data: Path = typer.Argument(..., help="dataset folder"),
     out: Path = typer.Argument(..., help="output PNG"),
-    seq: str = typer.Option(..., "--seq", help="sequence name (e.g. 08, scene-0061)"),
+    sequence: str | None = typer.Option(
+        None, "--sequence", help="sequence name as on disk (e.g. 08, scene-0061; default: first)"
+    ),
     scan: int = typer.Option(0, "--scan", help="scan index within the sequence"),
+    seq: str | None = typer.Option(None, "--seq", hidden=True, help="old name of --sequence"),
     kind: str | None = typer.Option(None, help="kitti | nuscenes | custom (default: detect)"),
     color_by: str = typer.Option("mos", help="colour points by: mos | class"),
     option: list[str] | None = typer.Option(None, "--option", "-o", help="reader KEY=VALUE"),
 ) -> None:
-    """Render one scan as a bird's-eye view with labels and boxes."""
+    """Render one scan as a bird's-eye view: points coloured by MOS state (default) or class
+    (--color-by class), boxes by state, the ego at its pose."""
     from topmos.pipelines.dataset import show_scan
 
     if color_by not in ("mos", "class"):
         raise typer.BadParameter(f"--color-by must be mos or class, got {color_by!r}")
     try:
-        path = show_scan(data, out, seq, scan, kind, color_by, reader_options(option))  # type: ignore[arg-type]
+        sequence = alias(sequence, seq, "--sequence", "--seq")
+        path = show_scan(data, out, sequence, scan, kind, color_by, reader_options(option))  # type: ignore[arg-type]
     except (DatasetError, IndexError) as exc:
         fail(exc)
     typer.echo(f"wrote {path}")
@@ -75,10 +80,15 @@ def show(
 @labels_app.command("nuscenes")
 def labels_nuscenes(
     dataroot: Path = typer.Argument(..., help="nuScenes dataroot"),
-    version: str = typer.Option("v1.0-mini", help="v1.0-mini | v1.0-trainval | ..."),
-    cache: Path | None = typer.Option(
-        None, help="cache folder (default: DATAROOT/topmos_labels/VERSION)"
+    version: str | None = typer.Option(
+        None,
+        "--version",
+        help="v1.0-mini | v1.0-trainval | ... (default: the one v1.0-* folder in DATAROOT)",
     ),
+    out: Path | None = typer.Option(
+        None, "--out", help="label cache folder to write (default: DATAROOT/topmos_labels/VERSION)"
+    ),
+    cache: Path | None = typer.Option(None, "--cache", hidden=True, help="old name of --out"),
     force: bool = typer.Option(False, help="recompute scenes already cached"),
     box_margin: float = typer.Option(
         0.1, help="m added per box side for the lidarseg-checked test"
@@ -93,7 +103,7 @@ def labels_nuscenes(
         stats = build_label_cache(
             dataroot,
             version,
-            cache,
+            alias(out, cache, "--out", "--cache"),
             force=force,
             box_margin=box_margin,
             shutter_window=SHUTTER_WINDOW if shutter else None,
@@ -103,7 +113,7 @@ def labels_nuscenes(
     console = Console()
     pts = stats["points"]
     total = max(sum(pts.values()), 1)
-    t = Table(title=f"nuScenes MOS labels ({version}, {stats['keyframes']} keyframes)")
+    t = Table(title=f"nuScenes MOS labels ({stats['version']}, {stats['keyframes']} keyframes)")
     t.add_column("points")
     t.add_column("count", justify="right")
     t.add_column("%", justify="right")

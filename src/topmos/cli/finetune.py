@@ -8,7 +8,7 @@ from typing import Any
 import typer
 from rich.console import Console
 
-from topmos.cli.app import app, fail, typed
+from topmos.cli.app import alias, app, data_options, device_of, fail, reader_options, typed
 from topmos.config import PAPER_FRACTIONS, ConfigError, FinetuneConfig, build
 
 
@@ -42,7 +42,11 @@ def finetune(
     set_: list[str] = typer.Option(
         [], "--set", help="override a setting, e.g. --set train.epochs=50 (repeatable)"
     ),
-    devices: int = typer.Option(1, "--devices", help="devices (DDP processes)"),
+    option: list[str] | None = typer.Option(
+        None, "--option", "-o", help="reader KEY=VALUE (= --set data.options.KEY=VALUE)"
+    ),
+    devices: int = typer.Option(1, "--devices", help="devices (processes) per node"),
+    num_nodes: int = typer.Option(1, "--num-nodes", help="nodes (multi-node DDP)"),
     accelerator: str = typer.Option("auto", "--accelerator", help="cpu | gpu | auto"),
     resume: bool = typer.Option(False, "--resume", help="continue from RUN_DIR/ckpt/last.ckpt"),
     no_test: bool = typer.Option(False, "--no-test", help="skip the test-split evaluation"),
@@ -64,6 +68,7 @@ def finetune(
 
     items = [
         *set_,
+        *data_options(option),
         *typed(task=task, fewshot__fraction=fraction, fewshot__seed=seed, train__seed=seed),
     ]
     try:
@@ -88,6 +93,7 @@ def finetune(
             resume=resume,
             test=not no_test,
             devices=devices,
+            num_nodes=num_nodes,
             accelerator=accelerator,
             console=console,
         )
@@ -138,7 +144,11 @@ def evaluate(
     ),
     batch_size: int = typer.Option(1, "--batch-size"),
     num_workers: int = typer.Option(0, "--num-workers"),
-    device: str = typer.Option("auto", "--device", help="cpu | cuda | auto"),
+    accelerator: str = typer.Option("auto", "--accelerator", help="cpu | gpu | auto"),
+    device: str | None = typer.Option(None, "--device", hidden=True, help="old --accelerator"),
+    option: list[str] | None = typer.Option(
+        None, "--option", "-o", help="reader KEY=VALUE (over the checkpoint's data.options)"
+    ),
     max_scans: int | None = typer.Option(
         None, "--max-scans", help="evaluate a seeded subset of this many scans"
     ),
@@ -167,10 +177,11 @@ def evaluate(
             pictures=pictures,
             batch_size=batch_size,
             num_workers=num_workers,
-            device=device,
+            device=device_of(alias(accelerator, device, "--accelerator", "--device", "auto")),
             max_scans=max_scans,
             console=console,
             all_scans=all_scans,
+            options=reader_options(option),
         )
     except (FileNotFoundError, RuntimeError, ValueError) as exc:
         fail(exc)  # also InitError, DatasetError: ValueErrors naming the file
@@ -208,8 +219,16 @@ def predict(
         help="poses file (or folder of <sequence>.txt) if not SCANS_DIR/poses.txt; `kiss-icp`: "
         "estimate each missing poses.txt with KISS-ICP first (extra `odometry`)",
     ),
+    out: Path | None = typer.Option(
+        None,
+        "--out",
+        help="folder for the outputs, OUT/<sequence>/predictions/ (default: next to the scans, "
+        "<scan folder>/predictions/)",
+    ),
     batch_size: int = typer.Option(1, "--batch-size"),
-    device: str = typer.Option("auto", "--device", help="cpu | cuda | auto"),
+    accelerator: str = typer.Option("auto", "--accelerator", help="cpu | gpu | auto"),
+    device: str | None = typer.Option(None, "--device", hidden=True, help="old --accelerator"),
+    option: list[str] | None = typer.Option(None, "--option", "-o", help="reader KEY=VALUE"),
 ) -> None:
     """Moving masks for your own scans: writes <scan folder>/predictions/<scan>.npy.
 
@@ -223,15 +242,18 @@ def predict(
 
     console = Console()
     kiss_icp = poses == "kiss-icp"
-    options: dict[str, Any] = {} if poses is None or kiss_icp else {"poses": Path(poses)}
+    options: dict[str, Any] = reader_options(option)
+    if poses is not None and not kiss_icp:
+        options["poses"] = Path(poses)
     try:
         res = predict_folder(
             checkpoint,
             scans_dir,
             batch_size=batch_size,
-            device=device,
+            device=device_of(alias(accelerator, device, "--accelerator", "--device", "auto")),
             console=console,
             estimate_poses=kiss_icp,
+            out_dir=out,
             **options,
         )
     except (FileNotFoundError, MissingExtraError, RuntimeError, ValueError) as exc:

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from topmos.cli.app import app, fail
+from topmos.cli.app import app, data_options, fail
 from topmos.config import ConfigError, PretrainConfig, build, method_names
 
 
@@ -24,6 +24,9 @@ def pretrain(
     config: Path | None = typer.Option(None, "--config", help="YAML file with overrides"),
     set_: list[str] = typer.Option(
         [], "--set", help="override a setting, e.g. --set train.epochs=3 (repeatable)"
+    ),
+    option: list[str] | None = typer.Option(
+        None, "--option", "-o", help="reader KEY=VALUE (= --set data.options.KEY=VALUE)"
     ),
     devices: int = typer.Option(1, "--devices", help="devices (processes) per node"),
     num_nodes: int = typer.Option(1, "--num-nodes", help="nodes (multi-node DDP)"),
@@ -43,7 +46,9 @@ def pretrain(
     from topmos.pretext.registry import pretext_settings
 
     try:
-        cfg: PretrainConfig = build("pretrain", profile, config, [*set_, ("method", method)])
+        cfg: PretrainConfig = build(
+            "pretrain", profile, config, [*set_, *data_options(option), ("method", method)]
+        )
         pretext_settings(cfg)  # the method's own section, checked before anything runs
     except (ConfigError, ValueError) as exc:
         raise typer.BadParameter(str(exc)) from exc

@@ -58,7 +58,7 @@ def spconv_algo(
     (spconv 2.3.8, ``pytorch/conv.py`` and ``ops.py``):
 
     * a CPU input: the implicit-GEMM index generation asserts ``indices.is_cuda``, so a CUDA
-      wheel cannot run the network on CPU (``evaluate --device cpu``);
+      wheel cannot run the network on CPU (``evaluate --accelerator cpu``);
     * eval mode: spconv calls ``ops.implicit_gemm`` directly instead of its autograd Function,
       whose ``custom_fwd(cast_inputs=float16)`` casts features and weights under autocast; fp16
       features then meet fp32 weights ("can't find suitable algorithm", spconv issue #563), which

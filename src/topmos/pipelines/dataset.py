@@ -12,6 +12,7 @@ import matplotlib
 import numpy as np
 
 from topmos.data.classes import CLASS_GROUP, CLASS_NAMES, GROUPS, MOS_MOVING, MOS_UNKNOWN
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.scan import Sequence
 from topmos.io import Progress, ProgressArg
@@ -152,7 +153,7 @@ def dataset_info(
 def show_scan(
     path: str | Path,
     out: str | Path,
-    sequence: str,
+    sequence: str | None = None,
     scan: int = 0,
     kind: str | None = None,
     color_by: Literal["mos", "class"] = "mos",
@@ -163,7 +164,14 @@ def show_scan(
     if color_by not in ("mos", "class"):
         raise ValueError(f"color_by must be mos or class, got {color_by!r}")
     ds = open_dataset(path, kind, **(options or {}))
+    if sequence is None:
+        names = ds.sequence_names()
+        if not names:
+            raise DatasetError(f"{path}: no sequences found")
+        sequence = names[0]
     seq = ds.sequence(sequence)
+    if not -len(seq) <= scan < len(seq):
+        raise DatasetError(f"{path}: sequence {seq.name!r} has {len(seq)} scans; --scan {scan}")
     s = seq[scan]
     colors = None
     if (color_by == "mos" and s.mos is None) or (color_by == "class" and s.semantic is None):

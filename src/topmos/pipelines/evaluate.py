@@ -191,6 +191,7 @@ def evaluate_checkpoint(
     net: MOSNet | None = None,
     config: Any = None,
     all_scans: bool = False,
+    options: dict[str, Any] | None = None,
 ) -> EvaluationResult:
     """Evaluate a ``topmos finetune`` checkpoint on ``split`` of the dataset at ``data_path``
     (a semantic-segmentation checkpoint goes to :func:`evaluate_semseg_checkpoint`).
@@ -202,6 +203,7 @@ def evaluate_checkpoint(
     scans with all ``n_input`` input scans are evaluated and the others are counted in
     ``excluded_scans``; ``all_scans`` evaluates every scan, the first ones of a sequence with the
     history they have (fewer input scans, as 4DMOS), e.g. for a benchmark submission.
+    options: reader options over the checkpoint's ``data.options`` (e.g. ``version``).
     """
     checkpoint = Path(checkpoint)
     if net is None or config is None:
@@ -221,10 +223,11 @@ def evaluate_checkpoint(
                 max_scans=max_scans,
                 progress=progress,
                 console=console,
+                options=options,
             )
         net, config = model.net, model.config
     data = config.data
-    dataset = open_dataset(data_path, kind=data.kind, **data.options)
+    dataset = open_dataset(data_path, kind=data.kind, **{**data.options, **(options or {})})
     split = resolve_test_split(dataset, split)
     sequences = dataset.sequences(split)
     if not sequences:
@@ -320,6 +323,7 @@ def predict_folder(
     console: Any = None,
     estimate_poses: bool = False,
     odometry: OdometrySettings | None = None,
+    out_dir: str | Path | None = None,
     **options: Any,
 ) -> PredictResult:
     """Moving masks for every scan of a custom scan folder (or a folder of such folders); class
@@ -330,7 +334,8 @@ def predict_folder(
     ``min_range`` of the model's config). ``options`` go to the reader (``poses``, ...).
     estimate_poses: first write ``F/poses.txt`` with KISS-ICP (settings ``odometry``, an
     :class:`~topmos.data.odometry.OdometrySettings`; default detected) for every folder without
-    one (after the checkpoint loaded, so a bad checkpoint costs no odometry).
+    one (after the checkpoint loaded, so a bad checkpoint costs no odometry). out_dir: write
+    ``out_dir/<sequence>/predictions/<name>.npy`` instead (the scan folders stay untouched).
     """
     model = load_finetuned(checkpoint, engine=engine)
     estimated = None
@@ -349,6 +354,7 @@ def predict_folder(
             progress,
             console,
             odometry=estimated,
+            out_dir=out_dir,
         )
     net, config = model.net, model.config
     paths: list[Path] = []
@@ -360,7 +366,7 @@ def predict_folder(
             self.by_name = {s.name: s for s in sequences}
 
         def write(self, seq: str, idx: int, state: np.ndarray) -> Path:
-            path = next_to_input(scans_dir, self.by_name[seq], idx, "predictions")
+            path = next_to_input(scans_dir, self.by_name[seq], idx, "predictions", out_dir)
             paths.append(write_npy_prediction(path, state))
             return path
 
@@ -381,13 +387,21 @@ def predict_folder(
     return PredictResult(n, time.perf_counter() - t0, paths, estimated)
 
 
-def next_to_input(scans_dir: str | Path, sequence: Sequence, index: int, folder: str) -> Path:
-    """``<sequence folder>/<folder>/<scan file stem>.npy``: where a custom scan's prediction goes."""
+def next_to_input(
+    scans_dir: str | Path,
+    sequence: Sequence,
+    index: int,
+    folder: str,
+    out_dir: str | Path | None = None,
+) -> Path:
+    """``<sequence folder>/<folder>/<scan file stem>.npy``: where a custom scan's prediction goes
+    (``out_dir/<sequence name>/<folder>/...`` with an ``out_dir``)."""
     files = getattr(sequence, "files", None)
     where = getattr(sequence, "folder", None)
     if files is None or where is None:
         raise ValueError(f"{scans_dir}: sequence {sequence.name!r} is not a folder of scan files")
-    return Path(where) / folder / f"{Path(files[index]).stem}.npy"
+    base = Path(where) if out_dir is None else Path(out_dir) / sequence.name
+    return base / folder / f"{Path(files[index]).stem}.npy"
 
 
 # --- semantic segmentation --------------------------------------------------------------------
@@ -509,6 +523,7 @@ def evaluate_semseg_checkpoint(
     max_scans: int | None = None,
     progress: bool = True,
     console: Any = None,
+    options: dict[str, Any] | None = None,
 ) -> EvaluationResult:
     """Per-class IoU and mIoU of a semantic-segmentation checkpoint on ``split`` of a dataset.
 
@@ -522,7 +537,9 @@ def evaluate_semseg_checkpoint(
     config, space = model.config, model.label_space
     if space is None:
         raise ValueError(f"{checkpoint}: a semantic checkpoint without a label space")
-    dataset = open_dataset(data_path, kind=config.data.kind, **config.data.options)
+    dataset = open_dataset(
+        data_path, kind=config.data.kind, **{**config.data.options, **(options or {})}
+    )
     split = resolve_test_split(dataset, split, space)
     sequences = dataset.sequences(split)
     if not sequences:
@@ -622,6 +639,7 @@ def predict_semseg_folder(
     progress: bool = True,
     console: Any = None,
     odometry: PosesResult | None = None,
+    out_dir: str | Path | None = None,
 ) -> PredictResult:
     """Class ids for custom scans: ``<folder>/semseg/<scan>.npy`` (uint8 per input point, the
     label space's train index 1..C, 0 = not predicted: outside the crop or inside ``min_range``)
@@ -643,7 +661,7 @@ def predict_semseg_folder(
 
     class _NextToInput:
         def write(self, seq: str, idx: int, pred: np.ndarray, info: dict[str, Any]) -> Path:
-            path = next_to_input(scans_dir, by_name[seq], idx, "semseg")
+            path = next_to_input(scans_dir, by_name[seq], idx, "semseg", out_dir)
             if path.parent not in folders:
                 folders.add(path.parent)
                 atomic_write(path.parent / "classes.json", legend)

@@ -20,7 +20,7 @@ from topmos.io import Progress, atomic_write
 
 def build_label_cache(
     dataroot: Path | str,
-    version: str = "v1.0-mini",
+    version: str | None = None,
     cache_dir: Path | str | None = None,
     force: bool = False,
     progress: bool = True,
@@ -32,7 +32,8 @@ def build_label_cache(
     Scenes already cached with the current rule and settings are skipped (resumable) unless
     ``force``. ``box_margin=0, shutter_window=None`` gives the bare rule (tight boxes only).
     Statistics: points per MOS state, ego points, annotations per (group, state), per scene.
-    Also written to ``<cache_dir>/stats.json``.
+    Also written to ``<cache_dir>/stats.json``. version: None detects the one ``v1.0-*`` table
+    folder of ``dataroot`` (as the reader does).
     """
     ds = NuScenesDataset(
         dataroot,
@@ -43,7 +44,8 @@ def build_label_cache(
     )
     out_dir = ds.label_cache
     stats: dict[str, Any] = {
-        "version": version,
+        "version": ds.version,
+        "cache": str(out_dir),
         "rule": ds.label_rule,
         "keyframes": 0,
         "points": {"static": 0, "moving": 0, "unknown": 0},
