@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 import torch
 import yaml
 from typer.testing import CliRunner
@@ -120,3 +121,26 @@ def test_finetune_task_option_picks_the_task_and_its_profile_section(tmp_path):
     assert mos["task"] == "mos" and mos["train"]["epochs"] == 400
     bad = runner.invoke(app, ["finetune", str(tmp_path), "--out", "r", "--task", "seg"])
     assert bad.exit_code != 0 and "unknown fine-tuning task 'seg'" in bad.output
+
+
+def test_finetune_without_a_test_split_fails_before_training(tmp_path, monkeypatch):
+    """No labelled test/val split: the error comes before any training and names options that
+    `finetune` has (--no-test, fewshot.test_split), not evaluate's --split."""
+    from tests.helpers.readers_synth import make_sequence as synth
+    from topmos.data.writers.kitti import write_kitti_sequence
+
+    for i in range(3):
+        write_kitti_sequence(synth(n_scans=2, keyframe_every=1, seed=i), tmp_path / "k", i)
+    monkeypatch.setattr(
+        "topmos.pipelines.finetune.fit_mos",
+        lambda *a, **k: (_ for _ in ()).throw(AssertionError("training started")),
+    )
+    args = ["finetune", str(tmp_path / "k"), "--out", str(tmp_path / "run")]
+    args += ["--profile", "cpu-small", "--fraction", "0.5"]
+    res = runner.invoke(app, args)
+    assert res.exit_code == 1, res.output
+    assert "no labelled test split" in res.output and "--no-test" in res.output
+    assert "--split" not in res.output
+    assert not (tmp_path / "run").exists()
+    with pytest.raises(AssertionError, match="training started"):
+        runner.invoke(app, [*args, "--no-test"], catch_exceptions=False)

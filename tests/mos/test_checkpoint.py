@@ -53,9 +53,13 @@ def test_init_mismatch_lists_keys(tmp_path):
     msg = str(err.value)
     assert str(path) in msg
     assert "missing keys 1 ['final.bias']" in msg
-    assert "unexpected keys" in msg and "'extra.weight'" in msg
+    assert re.search(r"unexpected keys [1-9]\d* \[", msg)  # a count and the first few
     assert re.search(r"shape mismatches [1-9]\d* \[", msg)
     assert "model.plan='4dmos'" in msg
+    # the architecture difference and its fix come first, before any key list
+    assert msg.index("model.plan='4dmos'") < msg.index("missing keys")
+    assert "--set model.plan=4dmos" in msg.split(". Details:")[0]
+    assert len(msg) < 1500
     bad = tmp_path / "nothing.ckpt"
     torch.save({"state_dict": {"task.w": torch.zeros(1)}}, bad)
     with pytest.raises(InitError, match="no encoder weights"):

@@ -171,7 +171,7 @@ def init_encoder(encoder: SparseUNet4D, path: str | Path) -> str:
     state, src_cfg, kind = encoder_weights(path)
     missing, unexpected, wrong = state_mismatch(encoder, state)
     if missing or unexpected or wrong:
-        hint = ""
+        diffs: list[str] = []
         if src_cfg is not None:
             try:
                 theirs = EncoderConfig.model_validate(src_cfg)
@@ -180,18 +180,25 @@ def init_encoder(encoder: SparseUNet4D, path: str | Path) -> str:
                     for f in ARCH_FIELDS
                     if getattr(theirs, f) != getattr(encoder.config, f)
                 ]
-                if diffs:
-                    hint = "; the file's encoder was built with " + ", ".join(diffs)
             except Exception:  # noqa: BLE001 - the hint is optional
                 pass
+        # the useful line first: what differs and the option that fixes it; the keys after
+        lead = f"{path} ({kind}): encoder weights do not fit the fine-tuning encoder"
+        if diffs:
+            fix = " ".join(
+                f"--set model.{f}={getattr(theirs, f)}"
+                for f in ARCH_FIELDS
+                if getattr(theirs, f) != getattr(encoder.config, f) and f == "plan"
+            )
+            lead += f": the file's encoder was built with {', '.join(diffs)}"
+            lead += f"; fine-tune with the same settings ({fix or 'the same model.* settings'})"
 
         def show(xs: list[str]) -> str:
-            return f"{len(xs)} {xs[:10]}{' ...' if len(xs) > 10 else ''}"
+            return f"{len(xs)} {xs[:3]}{' ...' if len(xs) > 3 else ''}"
 
         raise InitError(
-            f"{path} ({kind}): encoder weights do not fit the fine-tuning encoder: "
-            f"missing keys {show(missing)}, unexpected keys {show(unexpected)}, "
-            f"shape mismatches {show(wrong)}{hint}"
+            f"{lead}. Details: missing keys {show(missing)}, unexpected keys {show(unexpected)}, "
+            f"shape mismatches {show(wrong)}"
         )
     encoder.load_state_dict(state, strict=True)
     return kind

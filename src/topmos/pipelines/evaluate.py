@@ -113,7 +113,10 @@ def _is_labelled(seqs: list[Sequence], space: LabelSpace | None = None) -> bool:
 
 
 def resolve_test_split(
-    dataset: Any, split: str | None = None, space: LabelSpace | None = None
+    dataset: Any,
+    split: str | None = None,
+    space: LabelSpace | None = None,
+    hint: str = "name one with --split",
 ) -> str:
     """The split to test on: ``split`` if given, else the first of :data:`TEST_SPLIT_ORDER` that
     exists, has sequences on disk and carries MOS labels (semantic labels of ``space`` when given;
@@ -122,7 +125,9 @@ def resolve_test_split(
     names = dataset.split_names()
     if split is not None:
         if split not in names:
-            raise ValueError(f"{dataset.root}: unknown split {split!r}; known: {', '.join(names)}")
+            raise ValueError(
+                f"{dataset.root}: unknown split {split!r}; known: {', '.join(names)}; {hint}"
+            )
         return split
     for cand in TEST_SPLIT_ORDER:
         if cand in names and dataset.split_sequence_names(cand):
@@ -130,7 +135,7 @@ def resolve_test_split(
                 return cand
     raise ValueError(
         f"{dataset.root}: no labelled test split found (tried {', '.join(TEST_SPLIT_ORDER)}; "
-        f"splits: {', '.join(names)}); name one with --split"
+        f"splits: {', '.join(names)}); {hint}"
     )
 
 

@@ -22,10 +22,14 @@ from typing import Any
 import lightning as L
 
 from topmos.config import FinetuneConfig
+from topmos.data.label_spaces import label_space
 from topmos.data.registry import open_dataset, open_sequences
-from topmos.pipelines.evaluate import evaluate_checkpoint
+from topmos.pipelines.evaluate import evaluate_checkpoint, resolve_test_split
 from topmos.training.fewshot import FewShotSplit, select_fewshot
-from topmos.training.finetune import FinetuneResult, fit_mos, write_summary
+from topmos.training.finetune import FinetuneResult, fit_mos, resolve_task, write_summary
+
+#: what a fine-tuning user can do about a missing test split (options of `topmos finetune`)
+TEST_SPLIT_HINT = "pass --no-test to skip the test, or --set fewshot.test_split=NAME"
 
 
 def fewshot_sequences(
@@ -78,6 +82,8 @@ def run_finetune(
     every selected checkpoint at the end. Returns a :class:`FinetuneResult`.
     """
     split, train_seqs, val_seqs = fewshot_sequences(data_path, config)
+    if test:  # fail before training, not after it
+        check_test_split(config, data_path, [*train_seqs, *val_seqs])
     result = fit_mos(
         config,
         train_seqs,
@@ -97,6 +103,16 @@ def run_finetune(
         test_selected(result, config, data_path, console=console)
         write_summary(result)
     return result
+
+
+def check_test_split(config: FinetuneConfig, data_path: str | Path, sequences: list[Any]) -> str:
+    """The labelled split the run will be tested on (``fewshot.test_split`` or the dataset's
+    default), resolved before any training; a ValueError naming ``--no-test`` otherwise."""
+    dataset = open_dataset(data_path, kind=config.data.kind, **config.data.options)
+    space = None
+    if config.task == "semseg":
+        space = label_space(str(resolve_task(config, sequences).semseg.label_space))
+    return resolve_test_split(dataset, config.fewshot.test_split, space, hint=TEST_SPLIT_HINT)
 
 
 def test_selected(
