@@ -19,17 +19,18 @@ runner = CliRunner()
 def test_info_and_show(tmp_path):
     seq = make_sequence(n_scans=3, keyframe_every=1)
     write_kitti_sequence(seq, tmp_path / "k", 8)
-    res = runner.invoke(app, ["info", str(tmp_path / "k")], terminal_width=200)
+    res = runner.invoke(app, ["info", str(tmp_path / "k")], terminal_width=80)
     assert res.exit_code == 0, res.output
+    assert "…" not in res.output and max(map(len, res.output.splitlines())) <= 80
     n_pts = sum(len(s) for s in seq)
     assert f"{n_pts:,}" in res.output  # total points
     rows = [[c.strip() for c in line.split("│")[1:-1]] for line in res.output.splitlines()]
-    row = next(r for r in rows if r and r[0] == "08")
+    row, objects = [r for r in rows if r and r[0] == "08"]
     assert row[1] == "3" and row[2] == f"{n_pts:,}"
     moving = sum(int(((s.mos == 1) & ~s.ego_mask).sum()) for s in seq)  # KITTI: ego unlabeled
     assert row[4] == f"{100 * moving / n_pts:.2f}"
     # moving objects by group: vehicle 1 (the driving car), cycle 0, human 1 (the walker)
-    assert row[-3:] == ["1", "0", "1"]
+    assert objects[1:] == ["1", "0", "1"]
     png = tmp_path / "s.png"
     res = runner.invoke(
         app, ["show", str(tmp_path / "k"), str(png), "--sequence", "08", "--scan", "1"]

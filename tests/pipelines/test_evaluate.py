@@ -165,6 +165,13 @@ def test_evaluate_checkpoint_kitti_layout_matches_semantic_kitti_api(tmp_path):
     assert js["config"]["data"]["window"]["crop"] == [[-12.0, 12.0], [-12.0, 12.0], [-3.0, 3.0]]
     assert js["metrics"]["confusion"]["tp"] == res.report.confusion.tp
     assert js["excluded_scans"] == 1 and js["all_scans"] is False
+    # a rerun into the same folder with fewer pictures leaves none of the old ones behind
+    rerun = evaluate_checkpoint(
+        tmp_path / "oracle.ckpt", root, out_dir=out, pictures=1, progress=False,
+        net=Oracle(), config=cfg,
+    )  # fmt: skip
+    assert sorted((out / "pictures").glob("*.png")) == sorted(rerun.pictures)
+    assert len(rerun.pictures) == 1
     # --all-scans: every labelled scan, the first with the history it has
     every = evaluate_checkpoint(
         tmp_path / "oracle.ckpt",

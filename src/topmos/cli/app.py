@@ -85,3 +85,18 @@ def device_of(accelerator: str) -> str:
 def data_options(pairs: list[str] | None) -> list[tuple[str, Any]]:
     """``-o KEY=VALUE`` reader options of a training command as ``data.options.KEY`` overrides."""
     return [(f"data.options.{k}", v) for k, v in reader_options(pairs).items()]
+
+
+def warn_paper_on_cpu(profile: str, accelerator: str) -> None:
+    """One warning line when the ``paper`` profile (GPU-sized: the full plan, batch and loader
+    workers) is about to train on a CPU, pointing to the CPU profile."""
+    if profile != "paper" or accelerator not in ("auto", "cpu"):
+        return
+    import torch
+
+    if accelerator == "cpu" or not torch.cuda.is_available():
+        typer.echo(
+            "warning: --profile paper (the default) is the paper's GPU setting: on this CPU it "
+            "is very slow; --profile cpu-small runs in minutes",
+            err=True,
+        )

@@ -32,21 +32,24 @@ def info(
         res = dataset_info(data, kind, split, reader_options(option), max_scans, console=console)
     except DatasetError as exc:
         fail(exc)
-    table = Table(title=f"{res.kind} dataset {res.root}")
+    # two tables, each within 80 columns: point shares, then moving objects per class group
+    table = Table(title=f"{res.kind} dataset {res.root}: points by MOS state")
     for col in ("sequence", "scans", "points", "static %", "moving %", "unknown %", "ego %"):
         table.add_column(col, justify="right")
-    for g in GROUPS:
-        table.add_column(f"moving {g}", justify="right")
+    objects = Table(title="moving objects per class group (annotated objects)")
+    for col in ("sequence", *GROUPS):
+        objects.add_column(col, justify="right")
 
     def row(r: SequenceInfo, scans: str, **style: str) -> None:
         pct = [f"{r.percent(w):.2f}" for w in ("static", "moving", "unknown", "ego")]
-        objs = [str(r.moving_objects[g]) for g in GROUPS]
-        table.add_row(r.name, scans, f"{r.points:,}", *pct, *objs, **style)
+        table.add_row(r.name, scans, f"{r.points:,}", *pct, **style)
+        objects.add_row(r.name, *[str(r.moving_objects[g]) for g in GROUPS], **style)
 
     for r in res.sequences:
         row(r, str(r.scans))
     row(res.total, "", style="bold")
     console.print(table)
+    console.print(objects)
     console.print(f"splits: {', '.join(res.splits)}")
 
 

@@ -8,7 +8,16 @@ from typing import Any
 import typer
 from rich.console import Console
 
-from topmos.cli.app import alias, app, data_options, device_of, fail, reader_options, typed
+from topmos.cli.app import (
+    alias,
+    app,
+    data_options,
+    device_of,
+    fail,
+    reader_options,
+    typed,
+    warn_paper_on_cpu,
+)
 from topmos.config import PAPER_FRACTIONS, ConfigError, FinetuneConfig, build
 
 
@@ -78,6 +87,7 @@ def finetune(
     if print_config:
         typer.echo(cfg.to_yaml())
         raise typer.Exit()
+    warn_paper_on_cpu(profile, accelerator)
     console = Console()
     if cfg.fewshot.fraction not in PAPER_FRACTIONS:
         console.print(
@@ -118,6 +128,9 @@ def finetune(
             )
         )
     console.print(f"run folder: {result.run_dir} (summary.json)")
+    best = next(iter(result.best.values()), None) if result.best else None
+    if best is not None:
+        console.print(f"next: topmos evaluate {best} {data} --out eval/ --pictures 4")
 
 
 @app.command("evaluate")

@@ -182,15 +182,21 @@ def preprocess_cmd(
         f"shard {shard}/{num_shards}: {rep.keyframes} keyframes: {rep.computed} computed, "
         f"{rep.skipped} already valid, {rep.repaired} repaired; {rep.seconds:.1f} s"
     )
-    table = Table(title="samples (this shard)")
-    for col in ("class", "before capping", "stored"):
-        table.add_column(col, justify="right")
-    for n in rep.before:
-        table.add_row(n, f"{rep.before[n]:,}", f"{rep.after[n]:,}")
-    console.print(table)
+    if num_shards > 1:  # with one shard the cache's table below is the same
+        table = Table(title="samples (this shard)")
+        for col in ("class", "before capping", "stored"):
+            table.add_column(col, justify="right")
+        for n in rep.before:
+            table.add_row(n, f"{rep.before[n]:,}", f"{rep.after[n]:,}")
+        console.print(table)
     per = rep.bytes / max(rep.keyframes, 1)
     console.print(f"size: {rep.bytes / 2**20:.1f} MiB, {per / 2**20:.2f} MiB per keyframe")
-    _print_manifest(console, res.manifest, f"cache {out} (all shards so far)")
+    _print_manifest(
+        console, res.manifest, f"cache {out}" + (" (all shards so far)" if num_shards > 1 else "")
+    )
+    console.print(
+        f"next: topmos pretrain {data} --cache {out} --out runs/top (--profile cpu-small on a CPU)"
+    )
 
 
 @app.command("show-overlap")

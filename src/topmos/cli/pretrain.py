@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from topmos.cli.app import app, data_options, fail
+from topmos.cli.app import app, data_options, fail, warn_paper_on_cpu
 from topmos.config import ConfigError, PretrainConfig, build, method_names
 
 
@@ -55,6 +55,7 @@ def pretrain(
     if print_config:
         typer.echo(cfg.to_yaml())
         raise typer.Exit()
+    warn_paper_on_cpu(profile, accelerator)
     try:
         result = run_pretrain(
             cfg,
@@ -96,5 +97,6 @@ def export_encoder_cmd(
     src = obj["source"]
     typer.echo(
         f"wrote {path}: {len(obj['state_dict'])} tensors, {n / 1e6:.2f} M values, plan "
-        f"{obj['config']['plan']}, method {src['method']}, step {src['global_step']}"
+        f"{obj['config']['plan']}, method {src['method']}, step {src['global_step']}\n"
+        f"next: topmos finetune DATA --init {path} --fraction 0.1 --out runs/ft"
     )

@@ -110,3 +110,11 @@ def simulate(
     _print_summary(console, result.stats, out_dir, cfg)
     if result.preview is not None:
         console.print(f"preview written to {result.preview}")
+    console.print(next_hint(fmt, out_dir))
+
+
+def next_hint(fmt: str, out_dir: Path) -> str:
+    """The command a newcomer runs after simulating ``fmt`` data into ``out_dir``."""
+    if fmt == "custom":
+        return f"next: topmos predict MODEL.ckpt {out_dir} (or topmos poses {out_dir})"
+    return f"next: topmos info {out_dir}; topmos preprocess {out_dir} --out cache/{out_dir.name}"

@@ -23,6 +23,7 @@ from topmos.data.scan import Sequence
 from topmos.evaluation.metrics import MOSMetrics, MOSReport
 from topmos.io import Progress
 from topmos.models.mos_head import MOSNet
+from topmos.models.quiet import quiet_libraries
 from topmos.mos.dataset import MOSCollate, MOSDataset
 
 
@@ -33,7 +34,8 @@ class ScanWriter(Protocol):
 
 
 def resolve_device(device: str = "auto") -> torch.device:
-    """``auto`` -> CUDA when available, else CPU."""
+    """``auto`` -> CUDA when available, else CPU (and the understood library noise silenced)."""
+    quiet_libraries()
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():

@@ -75,6 +75,8 @@ class DemoSettings:
     # extra overrides of the two configs ("key=value" text or (key, value) pairs)
     overrides_pretrain: tuple[str | tuple[str, Any], ...] = ()
     overrides_finetune: tuple[str | tuple[str, Any], ...] = ()
+    # printed under the table (what the numbers of this setting can and cannot show)
+    note: str = ""
 
 
 #: a shrunken run for tests and a first look (about a minute)
@@ -89,6 +91,11 @@ QUICK = DemoSettings(
     val_max_scans=3,
     test_max_scans=3,
     workers=0,
+    note=(
+        "--quick: 2 pre-training samples and 2 fine-tuning epochs on one scene, so values of 0 (no "
+        "moving point predicted yet) are expected; it checks that every stage runs. The full "
+        "demo (without --quick) trains long enough to give non-zero metrics."
+    ),
 )
 
 
@@ -244,6 +251,8 @@ def run_demo(out: Path, settings: DemoSettings = DemoSettings(), console: Any = 
         + ", ".join(f"{k} {v:.0f} s" for k, v in times.items() if k != "total")
         + f"; total {times['total'] / 60:.1f} min"
     )
+    if s.note:
+        console.print(f"[yellow]note: {s.note}[/yellow]")
     console.print(f"[bold yellow]{DISCLAIMER}[/bold yellow]")
     summary = {
         "settings": asdict(s),

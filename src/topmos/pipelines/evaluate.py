@@ -149,6 +149,15 @@ def picture_keys(keys: list[tuple[str, int]], n: int) -> list[tuple[str, int]]:
     return [keys[i] for i in dict.fromkeys(pos.tolist())]
 
 
+def clear_pictures(folder: Path) -> int:
+    """Remove the pictures an earlier evaluation wrote into ``folder`` (its ``*.png``), so that a
+    rerun into the same ``--out`` never shows old pictures beside new metrics; returns how many."""
+    old = sorted(folder.glob("*.png")) if folder.is_dir() else []
+    for p in old:
+        p.unlink()
+    return len(old)
+
+
 def render_pictures(
     sequences: list[Sequence],
     kept: dict[tuple[str, int], np.ndarray],
@@ -285,6 +294,7 @@ def evaluate_checkpoint(
         predictions=list(writer.written) if writer is not None else [],
     )
     if out is not None:
+        clear_pictures(out / "pictures")
         if wanted:
             result.pictures = render_pictures(sequences, kept, out / "pictures", checkpoint.stem)
         result.json_path = atomic_write(
@@ -599,6 +609,7 @@ def evaluate_semseg_checkpoint(
         result.prediction_split = writer.split
     if out is not None:
         result.confusion_path = confusion.save(out / "confusion.json")
+        clear_pictures(out / "pictures")
         if wanted:
             result.pictures = render_semseg_pictures(
                 sequences, kept, space, out / "pictures", checkpoint.stem

@@ -10,9 +10,10 @@ from typing import Any
 
 import lightning as L
 import torch
-from lightning.pytorch.callbacks import RichProgressBar, TQDMProgressBar
+from lightning.pytorch.callbacks import RichProgressBar
 
 from topmos.config import TrainSettings
+from topmos.models.quiet import quiet_libraries
 
 CKPT_DIR = "ckpt"
 LAST = "last.ckpt"
@@ -82,7 +83,9 @@ def make_trainer(
     """The trainer of a run: DDP (``gloo`` on CPU, ``nccl`` on CUDA) when ``devices * num_nodes``
     > 1, the schedule and logging of ``train``, a progress bar after ``callbacks`` (rich on a
     terminal) and before ``extra_callbacks``; the samplers split the items over ranks themselves.
-    ``options`` go to ``L.Trainer`` (logger, validation settings, ...)."""
+    ``options`` go to ``L.Trainer`` (logger, validation settings, ...). Progress bars only on a
+    terminal; a log file or pipe gets one line per epoch (:class:`EpochLines`)."""
+    quiet_libraries()
     strategy: Any = "auto"
     if devices * num_nodes > 1:
         from lightning.pytorch.strategies import DDPStrategy
@@ -91,7 +94,8 @@ def make_trainer(
             find_unused_parameters=train.find_unused_parameters,
             process_group_backend="nccl" if accelerator == "gpu" else "gloo",
         )
-    bar = [RichProgressBar() if sys.stdout.isatty() else TQDMProgressBar()]
+    tty = sys.stdout.isatty()
+    bar: list[L.Callback] = [RichProgressBar() if tty else EpochLines()]
     return L.Trainer(
         accelerator=accelerator,
         devices=devices,
@@ -109,9 +113,37 @@ def make_trainer(
             *(bar if train.progress_bar else []),
             *(extra_callbacks or []),
         ],
-        enable_progress_bar=train.progress_bar,
+        enable_progress_bar=train.progress_bar and tty,
         enable_model_summary=False,
         use_distributed_sampler=False,
         num_sanity_val_steps=0,
         **options,
     )
+
+
+class EpochLines(L.Callback):
+    """Progress for a log file or pipe: one line per training epoch (a bar's redraws would fill
+    the log with carriage returns), ``epoch E/N: step S, loss L, T s``."""
+
+    def __init__(self) -> None:
+        self._t0 = 0.0
+
+    def on_train_epoch_start(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        import time
+
+        self._t0 = time.perf_counter()
+
+    def on_train_epoch_end(self, trainer: L.Trainer, pl_module: L.LightningModule) -> None:
+        import time
+
+        if trainer.global_rank != 0:
+            return
+        metrics = trainer.callback_metrics
+        loss = next((metrics[k] for k in ("train/loss_epoch", "train/loss") if k in metrics), None)
+        shown = f", loss {float(loss):.4f}" if loss is not None else ""
+        total = trainer.max_epochs if trainer.max_epochs and trainer.max_epochs > 0 else "?"
+        print(
+            f"epoch {trainer.current_epoch + 1}/{total}: step {trainer.global_step}{shown}, "
+            f"{time.perf_counter() - self._t0:.1f} s",
+            flush=True,
+        )
