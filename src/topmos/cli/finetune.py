@@ -130,7 +130,7 @@ def finetune(
     console.print(f"run folder: {result.run_dir} (summary.json)")
     best = next(iter(result.best.values()), None) if result.best else None
     if best is not None:
-        console.print(f"next: topmos evaluate {best} {data} --out eval/ --pictures 4")
+        typer.echo(f"next: topmos evaluate {best} {data} --out eval/ --pictures 4")
 
 
 @app.command("evaluate")

@@ -194,7 +194,7 @@ def preprocess_cmd(
     _print_manifest(
         console, res.manifest, f"cache {out}" + (" (all shards so far)" if num_shards > 1 else "")
     )
-    console.print(
+    typer.echo(
         f"next: topmos pretrain {data} --cache {out} --out runs/top (--profile cpu-small on a CPU)"
     )
 

@@ -110,7 +110,7 @@ def simulate(
     _print_summary(console, result.stats, out_dir, cfg)
     if result.preview is not None:
         console.print(f"preview written to {result.preview}")
-    console.print(next_hint(fmt, out_dir))
+    typer.echo(next_hint(fmt, out_dir))
 
 
 def next_hint(fmt: str, out_dir: Path) -> str:

@@ -16,7 +16,7 @@ from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.scan import Sequence
 from topmos.io import Progress, ProgressArg
-from topmos.viz.bev import plot_scan_bev
+from topmos.viz.bev import heading_from_poses, plot_scan_bev
 
 
 class DatasetStats:
@@ -178,5 +178,9 @@ def show_scan(
         z = s.points[:, 2]
         zn = (z - np.percentile(z, 2)) / max(float(np.ptp(z)), 1e-6)
         colors = matplotlib.colormaps["viridis"](np.clip(zn, 0, 1))[:, :3]
-    title = f"{ds.kind} {seq.name} scan {scan}"
-    return plot_scan_bev(s, out, title=title, color_by=color_by, colors=colors)
+    what = "MOS state" if color_by == "mos" else "class"
+    if colors is not None:
+        what = f"height (no {color_by} labels)"
+    title = f"{ds.kind} {Path(path).name}: sequence {seq.name}, scan {scan % len(seq)}; {what}"
+    heading = heading_from_poses(seq.poses(), scan % len(seq))
+    return plot_scan_bev(s, out, title=title, color_by=color_by, colors=colors, heading=heading)

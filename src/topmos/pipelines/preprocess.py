@@ -151,6 +151,11 @@ def show_overlap(
         keep = entry.slot == slot
         origins = origins[slot : slot + 1]
         what = f"{seq.name} scan {scan}, adjacent offset {sample.adjacent[slot].offset:+d}"
+    capped = ", ".join(
+        f"{k} <= {v:g} x occupied" for k, v in (("free", config.k_free), ("unknown", config.k_unknown))
+        if v is not None
+    )  # fmt: skip
+    what += f"\nsamples as stored, after capping ({capped or 'no cap'})"
     pos = entry.positions(sample.current.points)[keep]
     path = plot_overlap_bev(
         sample.current.points, pos, entry.label[keep], out, origins, extent, title=what

@@ -22,10 +22,10 @@ from topmos.data.sensors import SENSOR_PRESETS, get_sensor
 from topmos.data.simulator import WorldConfig, sequence_seed, simulate_sequence
 from topmos.data.writers.custom import write_custom_sequence
 from topmos.data.writers.kitti import write_kitti_sequence
-from topmos.data.writers.nuscenes import write_nuscenes
+from topmos.data.writers.nuscenes import scene_names, write_nuscenes
 from topmos.io import Progress, ProgressArg, atomic_write
 from topmos.pipelines.dataset import DatasetStats
-from topmos.viz.bev import plot_scan_bev
+from topmos.viz.bev import heading_from_poses, plot_scan_bev
 
 
 class SimulateConfig(Config):
@@ -98,6 +98,7 @@ def simulate_dataset(
     seqs: list[Sequence] = []  # kept only for the nuScenes writer (it needs all scenes)
     stats = DatasetStats()
     first: Scan | None = None
+    first_poses, first_name = None, ""
     with Progress("simulating scans", config.sequences * per_seq, progress, console) as bar:
         for i, name in enumerate(names):
             done = i * per_seq
@@ -112,7 +113,12 @@ def simulate_dataset(
             )
             stats.add(seq)
             if first is None:
-                first = seq[0]
+                first, first_poses = seq[0], seq.poses()
+                # the name the first sequence has on disk (what `topmos show --sequence` takes)
+                first_name = {
+                    "kitti": "00",
+                    "nuscenes": scene_names(config.version, config.sequences)[0],
+                }.get(config.format, name)
             if config.format == "kitti":
                 bar.update(description=f"writing sequence {i:02d}")
                 write_kitti_sequence(seq, out, i)
@@ -132,6 +138,11 @@ def simulate_dataset(
                 )
     picture = None
     if preview is not None and first is not None:
-        title = f"{config.preset}: {first.name} (class, moving ringed)"
-        picture = plot_scan_bev(first, preview, title=title)
+        title = (
+            f"{out.name} ({config.format} layout, {config.preset}): sequence {first_name}, "
+            "scan 0; class, moving points ringed"
+        )
+        picture = plot_scan_bev(
+            first, preview, title=title, heading=heading_from_poses(first_poses, 0)
+        )
     return SimulateResult(out, names, stats.summary(), picture)

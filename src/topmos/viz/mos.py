@@ -1,8 +1,9 @@
 """Bird's-eye-view pictures of MOS results: every point coloured by its outcome under IoU_w/o.
 
 Colours: TP green, FP red, FN blue (missed moving points), TN light grey, ignored (unknown label
-or ego point) a pale tan. Moving ground-truth boxes are outlined when given. The outcome codes are
-those of :func:`topmos.evaluation.metrics.point_outcomes`.
+or ego point) a pale tan. Moving ground-truth boxes are outlined in black when given (in the
+legend as such; the legend sits outside the axes). The outcome codes are those of
+:func:`topmos.evaluation.metrics.point_outcomes`.
 """
 
 from __future__ import annotations
@@ -18,6 +19,7 @@ matplotlib.use("Agg")
 import matplotlib.pyplot as plt  # noqa: E402
 from matplotlib.lines import Line2D  # noqa: E402
 
+from topmos.data.classes import MOS_MOVING  # noqa: E402
 from topmos.data.scan import Boxes  # noqa: E402
 from topmos.evaluation.metrics import (  # noqa: E402
     OUTCOME_FN,
@@ -27,7 +29,7 @@ from topmos.evaluation.metrics import (  # noqa: E402
     OUTCOME_TP,
 )
 from topmos.io import atomic_write  # noqa: E402
-from topmos.viz.bev import sensor_frame_axes  # noqa: E402
+from topmos.viz.bev import draw_boxes, outside_legend, sensor_frame_axes  # noqa: E402
 
 #: outcome code -> (label, colour, marker size, draw order)
 OUTCOME_STYLE: dict[int, tuple[str, str, float, int]] = {
@@ -57,13 +59,11 @@ def _draw_panel(
             Line2D([], [], marker="o", ls="", color=colour, markersize=6,
                    label=f"{label} ({int(sel.sum())})")
         )  # fmt: skip
-    if boxes is not None and len(boxes):
-        corners = boxes.corners_bev()
-        for k in np.flatnonzero(boxes.moving == 1):
-            c = np.vstack([corners[k], corners[k][:1]])
-            ax.plot(c[:, 0], c[:, 1], color="black", lw=0.7, zorder=5)
-    sensor_frame_axes(ax, extent, "x [m]", markersize=7, zorder=6)
-    ax.legend(handles=handles, loc="upper right", fontsize=7, framealpha=0.9)
+    for h in draw_boxes(ax, boxes, states=(MOS_MOVING,)):
+        h.set_label("moving box (ground truth)")
+        handles.append(h)
+    handles.append(sensor_frame_axes(ax, extent, "x [m]", markersize=7))
+    outside_legend(ax, handles)
     if title:
         ax.set_title(title, fontsize=9)
 
@@ -102,7 +102,7 @@ def plot_mos_bev(
     """
     points, outcomes = np.asarray(points), np.asarray(outcomes)
     _check(points, outcomes)
-    fig, ax = plt.subplots(figsize=(7.5, 7.5))
+    fig, ax = plt.subplots(figsize=(9.0, 7.5))
     _draw_panel(ax, points, outcomes, boxes, extent, title)
     return _save(fig, path, dpi)
 
@@ -121,7 +121,7 @@ def plot_mos_side_by_side(
     if len(outcomes) != len(titles) or not outcomes:
         raise ValueError("plot_mos_side_by_side: give one title per outcome array (at least one)")
     points = np.asarray(points)
-    fig, axes = plt.subplots(1, len(outcomes), figsize=(6.0 * len(outcomes), 6.3), squeeze=False)
+    fig, axes = plt.subplots(1, len(outcomes), figsize=(7.4 * len(outcomes), 6.3), squeeze=False)
     for ax, out, title in zip(axes[0], outcomes, titles, strict=True):
         out = np.asarray(out)
         _check(points, out)
