@@ -1,3 +1,5 @@
+import warnings
+
 import numpy as np
 import pytest
 
@@ -114,3 +116,37 @@ def test_missing_poses_explains_how_to_get_them(tmp_path):
     msg = str(err.value)
     assert str(tmp_path) in msg and "poses" in msg and f"topmos poses {tmp_path}" in msg
     assert "--poses kiss-icp" in msg
+
+
+def _pose_lines(positions: np.ndarray, rotation: np.ndarray | None = None) -> str:
+    r = np.eye(3) if rotation is None else rotation
+    return "".join(
+        " ".join(f"{v:.9g}" for v in np.column_stack([r, p]).ravel()) + "\n" for p in positions
+    )
+
+
+def test_camera_frame_poses_are_warned_about(tmp_path):
+    """SemanticKITTI's poses.txt (cam0: z forward) beside its scans reads as an ego that drives
+    up; the LiDAR poses inv(Tr) P Tr of the same drive do not warn."""
+    from topmos.data.readers.kitti import parse_kitti_poses
+
+    n = 6
+    forward = np.arange(n)[:, None] * np.array([[0.0, 0.0, 1.0]])  # 1 m per scan along cam z
+    d = tmp_path / "camera"
+    d.mkdir()
+    for i in range(n):
+        np.save(d / f"{i:03d}.npy", PTS)
+    (d / "poses.txt").write_text(_pose_lines(forward))
+    with pytest.warns(UserWarning, match=r"100 % of the 5.0 m path goes along z.*inv\(Tr\)"):
+        open_dataset(d).sequences()
+    # the same drive in the LiDAR frame: Tr maps LiDAR (x fwd, y left, z up) to cam0
+    # (x right, y down, z fwd); the LiDAR poses inv(Tr) P Tr then move along x
+    tr = np.eye(4)
+    tr[:3, :3] = [[0, -1, 0], [0, 0, -1], [1, 0, 0]]
+    cam = parse_kitti_poses(d / "poses.txt")
+    lidar = np.linalg.inv(tr) @ cam @ tr
+    assert np.allclose(lidar[-1, :3, 3], [5.0, 0.0, 0.0])
+    (d / "poses.txt").write_text(_pose_lines(lidar[:, :3, 3], lidar[0, :3, :3]))
+    with warnings.catch_warnings():
+        warnings.simplefilter("error")
+        open_dataset(d).sequences()

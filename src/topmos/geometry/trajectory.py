@@ -148,3 +148,17 @@ def absolute_errors(gt: np.ndarray, est: np.ndarray) -> AbsoluteErrors:
     return AbsoluteErrors(
         float(np.sqrt(np.mean(dt**2))), float(np.sqrt(np.mean(dr**2))), float(dt[-1])
     )
+
+
+def vertical_motion_share(poses: np.ndarray) -> tuple[float, float]:
+    """``(share, length)``: the part of the path of ``poses`` (T, 4, 4) travelled along the world
+    z axis (sum of |dz| over the sum of step lengths, 0..1) and the path length (m).
+
+    A ground vehicle's LiDAR poses (z up) give a small share; camera-frame poses (KITTI's cam0:
+    z forward, y down) read as LiDAR poses make the vehicle "drive" along z: a share near 1."""
+    p = _check(poses)[:, :3, 3]
+    steps = np.diff(p, axis=0)
+    length = float(np.linalg.norm(steps, axis=1).sum())
+    if length <= 0:
+        return 0.0, 0.0
+    return float(np.abs(steps[:, 2]).sum() / length), length

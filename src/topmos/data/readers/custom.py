@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import importlib.util
 import re
+import warnings
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from topmos.config.window import EGO_BOXES, Box
 from topmos.data.readers import Dataset, DatasetError, check_not_empty, finite_mask
 from topmos.data.readers.kitti import parse_kitti_poses, read_kitti_bin
 from topmos.data.scan import Scan, Sequence
+from topmos.geometry.trajectory import vertical_motion_share
 
 SCAN_SUFFIXES = (".bin", ".pcd", ".ply", ".npy")
 _INTENSITY_NAMES = ("intensity", "remission", "reflectance", "i")
@@ -212,6 +214,26 @@ def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return pts, inten
 
 
+#: warn when more than this share of a path of at least VERTICAL_MIN_PATH m goes along z
+VERTICAL_SHARE, VERTICAL_MIN_PATH = 0.5, 2.0
+
+
+def warn_vertical_motion(poses_file: Path, poses: np.ndarray) -> bool:
+    """Warn (once per file) when the poses move mostly along z: camera-frame poses, e.g.
+    SemanticKITTI's ``poses.txt`` copied beside its scans, where the LiDAR poses are
+    ``inv(Tr) @ P @ Tr`` (``Tr`` from ``calib.txt``; docs/datasets.md). Returns whether it warned."""
+    share, length = vertical_motion_share(poses)
+    if length < VERTICAL_MIN_PATH or share <= VERTICAL_SHARE:
+        return False
+    warnings.warn(
+        f"{poses_file}: {100 * share:.0f} % of the {length:.1f} m path goes along z (up): these "
+        "look like camera-frame poses (SemanticKITTI's poses.txt is in the camera frame; the "
+        "LiDAR poses are inv(Tr) @ P @ Tr with Tr from calib.txt, docs/datasets.md)",
+        stacklevel=2,
+    )
+    return True
+
+
 def _missing_poses_error(folder: Path, n: int) -> DatasetError:
     have = importlib.util.find_spec("kiss_icp") is not None
     how = (
@@ -251,6 +273,7 @@ class CustomSequence(Sequence):
             raise DatasetError(
                 f"{poses_file}: {len(self._poses)} poses but {len(self.files)} scans in {self.folder}"
             )
+        warn_vertical_motion(poses_file, self._poses)
         times = self.folder / "times.txt"
         if times.is_file():
             try:
