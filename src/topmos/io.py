@@ -6,6 +6,9 @@
   on one file system). A failed write leaves the old file and removes the temporary one.
 * :class:`Progress`: one rich progress bar (description, bar, done / total, elapsed, ETA), a
   ``(done, total)`` callback instead, or nothing; the same three choices everywhere.
+* :func:`check_output_file` / :func:`check_output_dir`: an output path that cannot be used (a
+  folder where a file goes, a file where a folder goes, a parent that is a file) is an
+  :class:`~topmos.errors.OutputPathError` naming it, before any work is done.
 """
 
 from __future__ import annotations
@@ -16,8 +19,46 @@ from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, BinaryIO
 
+from topmos.errors import OutputPathError
+
 #: what a ``progress`` argument may be: True (a rich bar), False (nothing), or a callback
 ProgressArg = bool | Callable[[int, int], None]
+
+
+def _file_in_parents(path: Path) -> Path | None:
+    """The first existing non-folder among the parents of ``path`` (None if there is none)."""
+    for parent in reversed(path.absolute().parents):
+        if parent.exists() and not parent.is_dir():
+            return parent
+    return None
+
+
+def check_output_file(path: str | Path, what: str = "output file") -> Path:
+    """``path`` as a Path if a file can be written there; OutputPathError naming it if it is a
+    folder or if one of its parents is a file."""
+    path = Path(path)
+    if path.is_dir():
+        raise OutputPathError(f"{path}: is a folder; give a file name for the {what}")
+    blocker = _file_in_parents(path)
+    if blocker is not None:
+        raise OutputPathError(
+            f"{path}: cannot create the {what}: {blocker} is a file, not a folder"
+        )
+    return path
+
+
+def check_output_dir(path: str | Path, what: str = "output folder") -> Path:
+    """``path`` as a Path if it is a folder or can be created as one; OutputPathError naming it
+    if it (or one of its parents) is a file."""
+    path = Path(path)
+    if path.exists() and not path.is_dir():
+        raise OutputPathError(f"{path}: is a file; the {what} must be a folder (give another path)")
+    blocker = _file_in_parents(path)
+    if blocker is not None:
+        raise OutputPathError(
+            f"{path}: cannot create the {what}: {blocker} is a file, not a folder"
+        )
+    return path
 
 
 def temp_path(path: str | Path) -> Path:
@@ -40,7 +81,7 @@ def atomic_path(path: str | Path, fsync: bool = False) -> Iterator[Path]:
     For writers that want a file name (``trainer.save_checkpoint``); see :func:`atomic_write`.
     ``fsync``: flush the data to the disk before the rename (caches that must survive a crash).
     """
-    path = Path(path)
+    path = check_output_file(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = temp_path(path)
     try:

@@ -1,17 +1,102 @@
-"""The typer application object shared by every command module, and their small helpers.
+"""The typer application object shared by every command module, its error boundary and helpers.
 
 Command modules import their pipeline inside the command function: ``topmos --help`` and typos
 then answer at once instead of after loading torch and Lightning (seconds).
+
+The error boundary: every command is registered through :class:`TopmosTyper`, which wraps it so
+that a user error (:class:`topmos.errors.UserError`: ``ConfigError``, ``DatasetError``,
+``CacheError``, checkpoint errors, bad output paths; or a missing / existing / unreadable file)
+prints ONE line ``error: <message naming the file>`` on stderr and exits with code 1; anything
+else is a bug and shows its traceback. Messages are written with plain ``typer.echo`` (never
+through rich, which would wrap a long path over several lines), and status lines use
+:func:`console` (a rich console that does not wrap text either).
 """
 
 from __future__ import annotations
 
+import functools
+import warnings
+from collections.abc import Callable, Iterator
+from contextlib import contextmanager
 from typing import Any, NoReturn
 
 import typer
 import yaml
 
-app = typer.Typer(
+from topmos.errors import UserError, one_line
+
+#: operating-system errors that are about the user's files, not bugs
+USER_OS_ERRORS = (
+    FileNotFoundError,
+    FileExistsError,
+    IsADirectoryError,
+    NotADirectoryError,
+    PermissionError,
+)
+
+
+def error_message(exc: BaseException | str) -> str:
+    """The one-line message of a user error (an OSError of the system: ``file: reason``)."""
+    if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
+        where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
+        return one_line(f"{where}: {exc.strerror}")
+    return one_line(str(exc))
+
+
+def fail(exc: BaseException | str, code: int = 1) -> NoReturn:
+    """Print a one-line error (on stderr) and end the command with exit code ``code``."""
+    typer.echo(f"error: {error_message(exc)}", err=True)
+    raise typer.Exit(code)
+
+
+def usage(message: str, code: int = 2) -> NoReturn:
+    """A bad option value: one line on stderr, exit code 2 (click's code for usage errors)."""
+    fail(message, code)
+
+
+@contextmanager
+def _one_line_warnings() -> Iterator[None]:
+    """Warnings (dropped NaN points, unverified files, ...) as one ``warning:`` line each."""
+    previous = warnings.showwarning
+
+    def show(message: Any, category: Any, filename: str, lineno: int, *rest: Any) -> None:
+        typer.echo(f"warning: {one_line(str(message))}", err=True)
+
+    warnings.showwarning = show
+    try:
+        yield
+    finally:
+        warnings.showwarning = previous
+
+
+def boundary(func: Callable[..., Any]) -> Callable[..., Any]:
+    """Run a command with the error boundary (module docstring)."""
+
+    @functools.wraps(func)
+    def run(*args: Any, **kwargs: Any) -> Any:
+        with _one_line_warnings():
+            try:
+                return func(*args, **kwargs)
+            except (UserError, *USER_OS_ERRORS) as exc:
+                fail(exc)
+
+    return run
+
+
+class TopmosTyper(typer.Typer):
+    """A ``typer.Typer`` whose commands all run inside :func:`boundary`."""
+
+    def command(self, *args: Any, **kwargs: Any) -> Callable[[Callable[..., Any]], Any]:
+        register = super().command(*args, **kwargs)
+
+        def decorate(func: Callable[..., Any]) -> Any:
+            register(boundary(func))
+            return func
+
+        return decorate
+
+
+app = TopmosTyper(
     name="topmos",
     help=(
         "TOP: temporal overlapping prediction for LiDAR moving object segmentation.\n\n"
@@ -28,10 +113,12 @@ def _root() -> None:
     """TOP: temporal overlapping prediction for LiDAR moving object segmentation."""
 
 
-def fail(exc: Exception | str, code: int = 1) -> NoReturn:
-    """Print a one-line error (on stderr) and end the command with exit code ``code``."""
-    typer.echo(f"error: {exc}", err=True)
-    raise typer.Exit(code)
+def console(width: int | None = None) -> Any:
+    """The rich console of a command's status output: text is never wrapped (``soft_wrap``), so
+    a line with a long path stays one line; tables still fit the terminal (or ``width``)."""
+    from rich.console import Console
+
+    return Console(soft_wrap=True, width=width)
 
 
 def reader_options(pairs: list[str] | None) -> dict[str, object]:
@@ -39,19 +126,25 @@ def reader_options(pairs: list[str] | None) -> dict[str, object]:
     out: dict[str, object] = {}
     for item in pairs or []:
         if "=" not in item:
-            raise typer.BadParameter(f"{item!r}: expected KEY=VALUE (e.g. version=v1.0-mini)")
+            usage(f"--option {item!r}: expected KEY=VALUE (e.g. version=v1.0-mini)")
         k, v = item.split("=", 1)
-        out[k.strip()] = yaml.safe_load(v)
+        try:
+            out[k.strip()] = yaml.safe_load(v)
+        except yaml.YAMLError as exc:
+            usage(f"--option {item!r}: the value is not valid YAML ({one_line(exc)})")
     return out
 
 
-def bad_config(exc: Exception, param_hint: str | None = None) -> typer.BadParameter:
-    """A usage error (exit code 2) from a config error: the message without pydantic's framing."""
+def config_message(exc: Exception) -> str:
+    """One line from a pydantic validation error (``field: message; ...``) or any error."""
     errors = getattr(exc, "errors", None)
     if callable(errors):
-        msgs = [str(e.get("msg", "")).removeprefix("Value error, ") for e in errors()]
-        return typer.BadParameter("; ".join(msgs), param_hint=param_hint)
-    return typer.BadParameter(str(exc), param_hint=param_hint)
+        return "; ".join(
+            f"{'.'.join(str(p) for p in e.get('loc', ())) or 'value'}: "
+            + str(e.get("msg", "")).removeprefix("Value error, ")
+            for e in errors()
+        )
+    return one_line(str(exc))
 
 
 def typed(**fields: Any) -> list[tuple[str, Any]]:

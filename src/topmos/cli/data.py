@@ -5,14 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from topmos.cli.app import app, fail, reader_options
+from topmos.cli.app import TopmosTyper, app, console, reader_options, usage
 from topmos.data.classes import GROUPS
-from topmos.data.readers import DatasetError
 
-labels_app = typer.Typer(help="Compute and cache labels derived from a dataset's annotations.")
+labels_app = TopmosTyper(help="Compute and cache labels derived from a dataset's annotations.")
 app.add_typer(labels_app, name="labels")
 
 
@@ -27,11 +25,8 @@ def info(
     """Summarise a dataset: sequences, scans, points, MOS labels, moving objects per class group."""
     from topmos.pipelines.dataset import SequenceInfo, dataset_info
 
-    console = Console()
-    try:
-        res = dataset_info(data, kind, split, reader_options(option), max_scans, console=console)
-    except DatasetError as exc:
-        fail(exc)
+    out = console()
+    res = dataset_info(data, kind, split, reader_options(option), max_scans, console=out)
     table = Table(title=f"{res.kind} dataset {res.root}")
     for col in ("sequence", "scans", "points", "static %", "moving %", "unknown %", "ego %"):
         table.add_column(col, justify="right")
@@ -46,8 +41,8 @@ def info(
     for r in res.sequences:
         row(r, str(r.scans))
     row(res.total, "", style="bold")
-    console.print(table)
-    console.print(f"splits: {', '.join(res.splits)}")
+    out.print(table)
+    out.print(f"splits: {', '.join(res.splits)}")
 
 
 @app.command("show")
@@ -64,11 +59,8 @@ def show(
     from topmos.pipelines.dataset import show_scan
 
     if color_by not in ("mos", "class"):
-        raise typer.BadParameter(f"--color-by must be mos or class, got {color_by!r}")
-    try:
-        path = show_scan(data, out, seq, scan, kind, color_by, reader_options(option))  # type: ignore[arg-type]
-    except (DatasetError, IndexError) as exc:
-        fail(exc)
+        usage(f"--color-by must be mos or class, got {color_by!r}")
+    path = show_scan(data, out, seq, scan, kind, color_by, reader_options(option))  # type: ignore[arg-type]
     typer.echo(f"wrote {path}")
 
 
@@ -89,18 +81,15 @@ def labels_nuscenes(
     from topmos.data.readers.nuscenes_labels import SHUTTER_WINDOW
     from topmos.pipelines.labels import build_label_cache
 
-    try:
-        stats = build_label_cache(
-            dataroot,
-            version,
-            cache,
-            force=force,
-            box_margin=box_margin,
-            shutter_window=SHUTTER_WINDOW if shutter else None,
-        )
-    except DatasetError as exc:
-        fail(exc)
-    console = Console()
+    stats = build_label_cache(
+        dataroot,
+        version,
+        cache,
+        force=force,
+        box_margin=box_margin,
+        shutter_window=SHUTTER_WINDOW if shutter else None,
+    )
+    out = console()
     pts = stats["points"]
     total = max(sum(pts.values()), 1)
     t = Table(title=f"nuScenes MOS labels ({version}, {stats['keyframes']} keyframes)")
@@ -112,10 +101,10 @@ def labels_nuscenes(
     t.add_row(
         "ego (subset)", f"{stats['ego_points']:,}", f"{100 * stats['ego_points'] / total:.2f}"
     )
-    console.print(t)
+    out.print(t)
     a = Table(title="annotations by class group and MOS state")
     for col in ("group", "static", "moving", "unknown"):
         a.add_column(col, justify="right")
     for g, row in stats["annotations"].items():
         a.add_row(g, str(row["static"]), str(row["moving"]), str(row["unknown"]))
-    console.print(a)
+    out.print(a)

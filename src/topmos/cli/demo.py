@@ -8,9 +8,8 @@ from dataclasses import replace
 from pathlib import Path
 
 import typer
-from rich.console import Console
 
-from topmos.cli.app import app, fail
+from topmos.cli.app import app, console
 
 
 @app.command("demo")
@@ -30,8 +29,4 @@ def demo(
 
     settings = replace(QUICK if quick else DemoSettings(), seed=seed)
     # a log file or pipe gets a console wide enough for the 5-column table
-    console = Console() if sys.stdout.isatty() else Console(width=120)
-    try:
-        run_demo(out, settings, console=console)
-    except (FileExistsError, RuntimeError, ValueError) as exc:
-        fail(exc)
+    run_demo(out, settings, console=console() if sys.stdout.isatty() else console(width=120))

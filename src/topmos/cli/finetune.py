@@ -6,10 +6,15 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
 
-from topmos.cli.app import app, fail, typed
-from topmos.config import PAPER_FRACTIONS, ConfigError, FinetuneConfig, build
+from topmos.cli.app import app, console, typed, usage
+from topmos.config import PAPER_FRACTIONS, FinetuneConfig, build
+
+#: help of --threads (the measurement behind the default: docs/reliability.md)
+THREADS_HELP = (
+    "CPU threads for the network (default: 1, the fastest on a shared or loaded machine: "
+    "docs/reliability.md)"
+)
 
 
 @app.command("finetune")
@@ -34,6 +39,11 @@ def finetune(
     devices: int = typer.Option(1, "--devices", help="devices (DDP processes)"),
     accelerator: str = typer.Option("auto", "--accelerator", help="cpu | gpu | auto"),
     resume: bool = typer.Option(False, "--resume", help="continue from RUN_DIR/ckpt/last.ckpt"),
+    resume_from: Path | None = typer.Option(
+        None,
+        "--resume-from",
+        help="continue from this checkpoint of the run (e.g. RUN_DIR/ckpt/best_iou_wo.ckpt)",
+    ),
     no_test: bool = typer.Option(False, "--no-test", help="skip the test-split evaluation"),
     print_config: bool = typer.Option(
         False, "--print-config", help="print the resolved config and exit"
@@ -50,49 +60,43 @@ def finetune(
     from topmos.pipelines.finetune import run_finetune
 
     items = [*set_, *typed(fewshot__fraction=fraction, fewshot__seed=seed, train__seed=seed)]
-    try:
-        cfg: FinetuneConfig = build("finetune", profile, config, items)
-    except (ConfigError, ValueError) as exc:
-        raise typer.BadParameter(str(exc)) from exc
+    cfg: FinetuneConfig = build("finetune", profile, config, items)
     if print_config:
         typer.echo(cfg.to_yaml())
         raise typer.Exit()
-    console = Console()
+    out_console = console()
     if cfg.fewshot.fraction not in PAPER_FRACTIONS:
-        console.print(
+        out_console.print(
             f"[yellow]note: fraction {cfg.fewshot.fraction:g} is not one of the paper's "
             f"{', '.join(f'{f:g}' for f in PAPER_FRACTIONS)}[/yellow]"
         )
-    try:
-        result = run_finetune(
-            cfg,
-            data,
-            out,
-            init=init,
-            resume=resume,
-            test=not no_test,
-            devices=devices,
-            accelerator=accelerator,
-            console=console,
-        )
-    except (FileExistsError, FileNotFoundError, RuntimeError, ValueError) as exc:
-        fail(exc)  # also InitError, DatasetError: ValueErrors naming the file
+    result = run_finetune(
+        cfg,
+        data,
+        out,
+        init=init,
+        resume=resume_from if resume_from is not None else resume,
+        test=not no_test,
+        devices=devices,
+        accelerator=accelerator,
+        console=out_console,
+    )
     if not result.is_global_zero:
         return
     for m, info in result.selection.items():
-        console.print(
+        out_console.print(
             f"best {m}: {format_percent(info['value'])} % (validation) at epoch {info['epoch']}, "
             f"step {info['step']} -> {info['path']}"
         )
     if result.test:
         names = {m: f"best {m}" for m in result.test}
-        console.print(
+        out_console.print(
             comparison_table(
                 {names[m]: r for m, r in result.test.items()},
                 title=f"test split {result.test_split!r} [%]",
             )
         )
-    console.print(f"run folder: {result.run_dir} (summary.json)")
+    out_console.print(f"run folder: {result.run_dir} (summary.json)")
 
 
 @app.command("evaluate")
@@ -119,40 +123,39 @@ def evaluate(
     max_scans: int | None = typer.Option(
         None, "--max-scans", help="evaluate a seeded subset of this many scans"
     ),
+    threads: int | None = typer.Option(None, "--threads", min=1, help=THREADS_HELP),
 ) -> None:
     """Recall_obj, IoU_w/o and IoU of a fine-tuned checkpoint on a dataset split."""
     from topmos.pipelines.evaluate import evaluate_checkpoint
 
-    console = Console()
+    out_console = console()
     if out is None and (write_predictions or pictures > 0):
-        raise typer.BadParameter("--write-predictions and --pictures need --out")
-    try:
-        res = evaluate_checkpoint(
-            checkpoint,
-            data,
-            split=split,
-            out_dir=out,
-            write_predictions=write_predictions,
-            pictures=pictures,
-            batch_size=batch_size,
-            num_workers=num_workers,
-            device=device,
-            max_scans=max_scans,
-            console=console,
-        )
-    except (FileNotFoundError, RuntimeError, ValueError) as exc:
-        fail(exc)  # also InitError, DatasetError: ValueErrors naming the file
-    console.print(res.report.table(title=f"{checkpoint.name} on {data}, split {res.split!r}"))
-    console.print(
+        usage("--write-predictions and --pictures need --out")
+    res = evaluate_checkpoint(
+        checkpoint,
+        data,
+        split=split,
+        out_dir=out,
+        write_predictions=write_predictions,
+        pictures=pictures,
+        batch_size=batch_size,
+        num_workers=num_workers,
+        device=device,
+        max_scans=max_scans,
+        console=out_console,
+        threads=threads,
+    )
+    out_console.print(res.report.table(title=f"{checkpoint.name} on {data}, split {res.split!r}"))
+    out_console.print(
         f"{res.num_scans} scans in {res.seconds:.1f} s ({res.num_scans / max(res.seconds, 1e-9):.2f}"
         " scans/s)"
     )
     if res.json_path is not None:
-        console.print(f"metrics: {res.json_path}")
+        out_console.print(f"metrics: {res.json_path}")
     if res.predictions and out is not None:
-        console.print(f"predictions: {len(res.predictions)} files under {out / 'predictions'}")
+        out_console.print(f"predictions: {len(res.predictions)} files under {out / 'predictions'}")
     for p in res.pictures:
-        console.print(f"picture: {p}")
+        out_console.print(f"picture: {p}")
 
 
 @app.command("predict")
@@ -166,22 +169,30 @@ def predict(
     ),
     batch_size: int = typer.Option(1, "--batch-size"),
     device: str = typer.Option("auto", "--device", help="cpu | cuda | auto"),
+    threads: int | None = typer.Option(None, "--threads", min=1, help=THREADS_HELP),
 ) -> None:
     """Moving masks for your own scans: writes <scan folder>/predictions/<scan>.npy.
 
     Each .npy holds one int8 per input point: 1 moving, 0 static, -1 not predicted (outside the
-    model's crop or within its min_range).
+    model's crop or within its min_range). Two scans with the same name (x.bin and x.pcd) are
+    refused: their masks would be the same file.
     """
     from topmos.pipelines.evaluate import predict_folder
 
-    console = Console()
+    out_console = console()
     options: dict[str, Any] = {} if poses is None else {"poses": poses}
-    try:
-        res = predict_folder(
-            checkpoint, scans_dir, batch_size=batch_size, device=device, console=console, **options
-        )
-    except (FileNotFoundError, RuntimeError, ValueError) as exc:
-        fail(exc)  # also InitError, DatasetError: ValueErrors naming the file
+    res = predict_folder(
+        checkpoint,
+        scans_dir,
+        batch_size=batch_size,
+        device=device,
+        console=out_console,
+        threads=threads,
+        **options,
+    )
     folders = sorted({str(p.parent) for p in res.paths})
-    console.print(f"wrote {len(res.paths)} masks to {', '.join(folders)}")
-    console.print(f"{res.num_scans} scans in {res.seconds:.1f} s: {res.scans_per_s:.2f} scans/s")
+    out_console.print(f"wrote {len(res.paths)} masks to {', '.join(folders)}")
+    out_console.print(
+        f"{res.num_scans} scans in {res.seconds:.1f} s: {res.scans_per_s:.2f} scans/s "
+        f"({res.threads} CPU threads)"
+    )

@@ -6,13 +6,10 @@ from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
 from rich.table import Table
 
-from topmos.cli.app import app, fail, reader_options, typed
-from topmos.config import Box, ConfigError, PreprocessConfig, build
-from topmos.data.overlap.format import CacheError
-from topmos.data.readers import DatasetError
+from topmos.cli.app import app, console, reader_options, typed, usage
+from topmos.config import Box, PreprocessConfig, build
 
 _D = PreprocessConfig()  # the defaults shown in --help (the paper profile's)
 _CROP = (
@@ -26,9 +23,9 @@ def _ratio(value: str, name: str) -> float | None:
     try:
         v = float(value)
     except ValueError:
-        raise typer.BadParameter(f"{name}: expected a number or 'all', got {value!r}") from None
+        usage(f"{name}: expected a number or 'all', got {value!r}")
     if v < 0:
-        raise typer.BadParameter(f"{name}: must be >= 0, got {v}")
+        usage(f"{name}: must be >= 0, got {v}")
     return v
 
 
@@ -36,17 +33,17 @@ def _crop(value: str) -> Box | None:
     try:
         return Box.parse(value)
     except ValueError as exc:
-        raise typer.BadParameter(f"--crop: {exc}") from None
+        usage(f"--crop: {exc}")
 
 
-def _print_manifest(console: Console, manifest: dict[str, Any], title: str) -> None:
+def _print_manifest(out: Any, manifest: dict[str, Any], title: str) -> None:
     t = manifest["totals"]
     table = Table(title=f"{title}: {t['keyframes']} keyframes, {t['bytes'] / 2**20:.1f} MiB")
     for col in ("class", "before capping", "stored"):
         table.add_column(col, justify="right")
     for n in t["before"]:
         table.add_row(n, f"{t['before'][n]:,}", f"{t['after'][n]:,}")
-    console.print(table)
+    out.print(table)
 
 
 @app.command("preprocess")
@@ -120,27 +117,37 @@ def preprocess_cmd(
     ),
     quiet: bool = typer.Option(False, "--quiet", help="no progress bar"),
 ) -> None:
-    """Pre-compute the temporal overlapping samples of every keyframe (TOP pre-processing)."""
+    """Pre-compute the temporal overlapping samples of every keyframe (TOP pre-processing).
+
+    A rerun completes the cache: it keeps every entry whose settings and input scans (points and
+    poses, fingerprinted) are unchanged and recomputes the others, saying how many. --verify
+    CACHE checks every entry, and its input fingerprints against DATA (default: the dataset the
+    cache was built from, CACHE/source.json).
+    """
     from topmos.pipelines.preprocess import DatasetSelection, run_preprocess, verify_cache
 
-    console = Console()
+    out_console = console()
     selection = (
         DatasetSelection(data, kind, split, reader_options(option)) if data is not None else None
     )
     if verify is not None:
-        try:
-            res = verify_cache(verify, selection)
-        except (CacheError, DatasetError) as exc:
-            fail(exc)
-        _print_manifest(console, res.manifest, f"cache {verify}")
+        res = verify_cache(verify, selection)
+        _print_manifest(out_console, res.manifest, f"cache {verify}")
+        src = res.checked_against
+        inputs = (
+            f"input fingerprints checked against {src.path}"
+            if src is not None
+            else "input fingerprints NOT checked (give DATA to check them against the dataset)"
+        )
         if res.problems:
             for p in res.problems:
                 typer.echo(f"problem: {p}", err=True)
+            typer.echo(f"{len(res.problems)} problems; {inputs}", err=True)
             raise typer.Exit(1)
-        console.print(f"[green]ok[/green]: {res.entries} valid entries")
+        out_console.print(f"[green]ok[/green]: {res.entries} valid entries; {inputs}")
         return
     if selection is None or out is None:
-        fail("give DATA and --out CACHE (or --verify CACHE)")
+        usage("give DATA and --out CACHE (or --verify CACHE)")
     items = [*set_, *typed(beam_divergence=beam_divergence, lambda_occ=lambda_occ)]
     items += typed(max_range=max_range, min_confidence=min_confidence, seed=seed)
     if k_free is not None:
@@ -158,39 +165,34 @@ def preprocess_cmd(
         items.append(("window.crop", _crop(crop)))
     if all_keyframes:
         items.append(("window.full_window", False))
-    try:
-        cfg = build("preprocess", "paper", config, items)
-    except ConfigError as exc:
-        fail(f"invalid settings: {exc}")
+    cfg = build("preprocess", "paper", config, items)
     if shard >= num_shards:
-        fail(f"--shard {shard} must be < --num-shards {num_shards}")
-    try:
-        res = run_preprocess(
-            selection,
-            out,
-            cfg,
-            workers=workers,
-            num_shards=num_shards,
-            shard=shard,
-            overwrite=overwrite,
-            progress=not quiet,
-        )
-    except (CacheError, DatasetError) as exc:
-        fail(exc)
+        usage(f"--shard {shard} must be < --num-shards {num_shards}")
+    res = run_preprocess(
+        selection,
+        out,
+        cfg,
+        workers=workers,
+        num_shards=num_shards,
+        shard=shard,
+        overwrite=overwrite,
+        progress=not quiet,
+    )
     rep = res.report
-    console.print(
-        f"shard {shard}/{num_shards}: {rep.keyframes} keyframes: {rep.computed} computed, "
-        f"{rep.skipped} already valid, {rep.repaired} repaired; {rep.seconds:.1f} s"
+    out_console.print(
+        f"shard {shard}/{num_shards}: {rep.keyframes} keyframes: {rep.computed} computed "
+        f"({rep.changed} because their input scans changed, {rep.repaired} repaired), "
+        f"{rep.skipped} already valid; {rep.seconds:.1f} s"
     )
     table = Table(title="samples (this shard)")
     for col in ("class", "before capping", "stored"):
         table.add_column(col, justify="right")
     for n in rep.before:
         table.add_row(n, f"{rep.before[n]:,}", f"{rep.after[n]:,}")
-    console.print(table)
+    out_console.print(table)
     per = rep.bytes / max(rep.keyframes, 1)
-    console.print(f"size: {rep.bytes / 2**20:.1f} MiB, {per / 2**20:.2f} MiB per keyframe")
-    _print_manifest(console, res.manifest, f"cache {out} (all shards so far)")
+    out_console.print(f"size: {rep.bytes / 2**20:.1f} MiB, {per / 2**20:.2f} MiB per keyframe")
+    _print_manifest(out_console, res.manifest, f"cache {out} (all shards so far)")
 
 
 @app.command("show-overlap")
@@ -225,18 +227,15 @@ def show_overlap_cmd(
         window__n_future=n_future,
         window__stride=stride,
     )
-    try:
-        cfg = build("preprocess", "paper", None, items)
-        pic = show_overlap(
-            DatasetSelection(data, kind, split, reader_options(option)),
-            out_png,
-            scan,
-            sequence=sequence,
-            slot=slot,
-            cache=cache,
-            config=cfg,
-            extent=extent,
-        )
-    except (CacheError, ConfigError, DatasetError, ValueError) as exc:
-        fail(exc)
-    Console().print(f"wrote {pic.path} ({pic.samples:,} samples)")
+    cfg = build("preprocess", "paper", None, items)
+    pic = show_overlap(
+        DatasetSelection(data, kind, split, reader_options(option)),
+        out_png,
+        scan,
+        sequence=sequence,
+        slot=slot,
+        cache=cache,
+        config=cfg,
+        extent=extent,
+    )
+    console().print(f"wrote {pic.path} ({pic.samples:,} samples)")

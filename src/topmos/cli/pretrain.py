@@ -6,8 +6,8 @@ from pathlib import Path
 
 import typer
 
-from topmos.cli.app import app, fail
-from topmos.config import ConfigError, PretrainConfig, build, method_names
+from topmos.cli.app import app
+from topmos.config import PretrainConfig, build, method_names
 
 
 @app.command("pretrain")
@@ -29,6 +29,14 @@ def pretrain(
     num_nodes: int = typer.Option(1, "--num-nodes", help="nodes (multi-node DDP)"),
     accelerator: str = typer.Option("auto", "--accelerator", help="cpu | gpu | auto"),
     resume: bool = typer.Option(False, "--resume", help="continue from RUN_DIR/ckpt/last.ckpt"),
+    resume_from: Path | None = typer.Option(
+        None, "--resume-from", help="continue from this checkpoint of the run (e.g. an epoch one)"
+    ),
+    allow_partial: bool = typer.Option(
+        False,
+        "--allow-partial",
+        help="train on the keyframes the overlap cache covers even if it lacks some",
+    ),
     print_config: bool = typer.Option(
         False, "--print-config", help="print the resolved config and exit"
     ),
@@ -42,27 +50,22 @@ def pretrain(
     from topmos.pipelines.pretrain import run_pretrain
     from topmos.pretext.registry import pretext_settings
 
-    try:
-        cfg: PretrainConfig = build("pretrain", profile, config, [*set_, ("method", method)])
-        pretext_settings(cfg)  # the method's own section, checked before anything runs
-    except (ConfigError, ValueError) as exc:
-        raise typer.BadParameter(str(exc)) from exc
+    cfg: PretrainConfig = build("pretrain", profile, config, [*set_, ("method", method)])
+    pretext_settings(cfg)  # the method's own section, checked before anything runs
     if print_config:
         typer.echo(cfg.to_yaml())
         raise typer.Exit()
-    try:
-        result = run_pretrain(
-            cfg,
-            data,
-            cache,
-            out,
-            resume=resume,
-            devices=devices,
-            num_nodes=num_nodes,
-            accelerator=accelerator,
-        )
-    except (FileExistsError, FileNotFoundError, RuntimeError, ValueError) as exc:
-        fail(exc)  # also CacheError, DatasetError, ConfigError: ValueErrors naming the problem
+    result = run_pretrain(
+        cfg,
+        data,
+        cache,
+        out,
+        resume=resume_from if resume_from is not None else resume,
+        devices=devices,
+        num_nodes=num_nodes,
+        accelerator=accelerator,
+        allow_partial=allow_partial,
+    )
     if result.last_checkpoint is not None:
         loss = result.metrics.get("train/loss_epoch")
         shown = f", last epoch loss {loss:.4f}" if loss is not None else ""
@@ -79,13 +82,10 @@ def export_encoder_cmd(
     out: Path = typer.Argument(..., help="output file, e.g. encoder.pt"),
 ) -> None:
     """Write the pre-trained encoder (weights + its config, versioned) for fine-tuning."""
-    from topmos.mos.checkpoint import ExportError, read_export
+    from topmos.mos.checkpoint import read_export
     from topmos.training.export import export_encoder
 
-    try:
-        path = export_encoder(checkpoint, out)
-    except ExportError as exc:
-        fail(exc)
+    path = export_encoder(checkpoint, out)
     obj = read_export(path)
     n = sum(v.numel() for v in obj["state_dict"].values())
     src = obj["source"]

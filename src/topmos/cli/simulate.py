@@ -7,14 +7,12 @@ from typing import Any
 
 import typer
 from pydantic import ValidationError
-from rich.console import Console
 from rich.table import Table
 
-from topmos.cli.app import app, bad_config, fail
-from topmos.config import ConfigError
+from topmos.cli.app import app, config_message, console, usage
 
 
-def _print_summary(console: Console, stats: dict[str, Any], out: Path, cfg: Any) -> None:
+def _print_summary(out_console: Any, stats: dict[str, Any], out: Path, cfg: Any) -> None:
     table = Table(title=f"synthetic dataset: {out} ({cfg.format} layout, sensor {cfg.preset})")
     table.add_column("statistic")
     table.add_column("value", justify="right")
@@ -29,7 +27,7 @@ def _print_summary(console: Console, stats: dict[str, Any], out: Path, cfg: Any)
     table.add_row("ego points", f"{stats['ego_pct']:.2f} %")
     for name, n in sorted(stats["objects"].items()):
         table.add_row(f"objects: {name}", f"{n} ({stats['moving_objects'].get(name, 0)} moving)")
-    console.print(table)
+    out_console.print(table)
 
 
 @app.command("simulate")
@@ -61,12 +59,11 @@ def simulate(
 ) -> None:
     """Simulate a synthetic LiDAR street dataset and write it in the KITTI or nuScenes layout."""
     from topmos.data.simulator import WorldConfig
+    from topmos.io import check_output_dir
     from topmos.pipelines.simulate import SimulateConfig, simulate_dataset
 
     if fmt not in ("kitti", "nuscenes"):
-        raise typer.BadParameter(
-            f"unknown format {fmt!r}; use kitti or nuscenes", param_hint="--format"
-        )
+        usage(f"--format: unknown format {fmt!r}; use kitti or nuscenes")
     try:
         cfg = SimulateConfig(
             preset=preset,
@@ -77,21 +74,16 @@ def simulate(
             keyframes_only=keyframes_only,
         )
     except ValidationError as exc:
-        raise bad_config(exc, param_hint="--preset") from exc
-    if out_dir.exists() and not out_dir.is_dir():
-        raise typer.BadParameter(f"{out_dir} exists and is not a folder", param_hint="OUT_DIR")
+        usage(config_message(exc))
+    check_output_dir(out_dir, "dataset folder")
     if out_dir.is_dir() and any(out_dir.iterdir()) and not force:
-        fail(
+        usage(
             f"{out_dir} is not empty; pass --force to write into it "
-            "(existing files of the same sequences are overwritten)",
-            code=2,
+            "(existing files of the same sequences are overwritten)"
         )
-    try:
-        cfg.world = WorldConfig.load(world, overrides)
-    except ConfigError as exc:
-        fail(exc, code=2)
-    console = Console()
-    result = simulate_dataset(cfg, out_dir, preview=preview, console=console)
-    _print_summary(console, result.stats, out_dir, cfg)
+    cfg.world = WorldConfig.load(world, overrides)
+    out_console = console()
+    result = simulate_dataset(cfg, out_dir, preview=preview, console=out_console)
+    _print_summary(out_console, result.stats, out_dir, cfg)
     if result.preview is not None:
-        console.print(f"preview written to {result.preview}")
+        out_console.print(f"preview written to {result.preview}")

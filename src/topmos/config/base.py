@@ -17,10 +17,11 @@ from typing import Any, Self, TypeVar
 import yaml
 from pydantic import BaseModel, ConfigDict, ValidationError
 
+from topmos.errors import UserError
 from topmos.io import atomic_write
 
 
-class ConfigError(ValueError):
+class ConfigError(UserError):
     """A configuration value or file is wrong; the message names the file and the key."""
 
 

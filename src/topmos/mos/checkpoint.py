@@ -7,6 +7,9 @@
   export, a pre-training or a fine-tuning checkpoint) into a fine-tuning encoder, strictly;
 * :func:`load_mos_checkpoint`: the fine-tuned network and its :class:`FinetuneConfig` from a
   ``topmos finetune`` checkpoint (what evaluation and prediction start from).
+
+Every file is read with :func:`topmos.mos.torchfile.safe_load` (``weights_only=True``, content
+checksum verified): a file whose pickle asks for code is refused, naming the file.
 """
 
 from __future__ import annotations
@@ -20,17 +23,18 @@ from torch import Tensor
 from topmos.config import EncoderConfig, FinetuneConfig
 from topmos.models.encoder import EXPORT_FORMAT, EXPORT_VERSION, SparseUNet4D
 from topmos.models.mos_head import MOSNet
+from topmos.mos.torchfile import CheckpointError, safe_load
 
 FINETUNE_PREFIX = "net."
 ENCODER_PREFIXES = ("encoder.", "net.encoder.")  # pre-training module / fine-tuning module
 ARCH_FIELDS = ("plan", "stem_channels", "planes", "in_channels", "out_dim")
 
 
-class InitError(ValueError):
+class InitError(CheckpointError):
     """An ``--init`` file cannot initialise the encoder; the message names the file and keys."""
 
 
-class ExportError(ValueError):
+class ExportError(CheckpointError):
     """A checkpoint or an encoder file is missing or malformed; the message names the file."""
 
 
@@ -52,15 +56,11 @@ def state_mismatch(
 def read_export(path: str | Path) -> dict[str, Any]:
     """The checked export mapping of an encoder file (see the module docstring)."""
     p = Path(path)
-    if not p.is_file():
-        raise ExportError(f"{p}: no such encoder file")
-    try:
-        obj = torch.load(p, map_location="cpu", weights_only=True)
-    except Exception as exc:  # noqa: BLE001
-        raise ExportError(
-            f"{p}: not a topmos encoder file ({type(exc).__name__}: {exc}); export one with "
-            "`topmos export-encoder RUN_DIR/ckpt encoder.pt`"
-        ) from exc
+    return check_export(safe_load(p, "encoder", ExportError), p)
+
+
+def check_export(obj: Any, p: Path) -> dict[str, Any]:
+    """``obj`` (a loaded file) if it is a valid encoder export, else ExportError naming ``p``."""
     if not isinstance(obj, dict) or obj.get("format") != EXPORT_FORMAT:
         fmt = obj.get("format") if isinstance(obj, dict) else type(obj).__name__
         hint = (
@@ -112,12 +112,7 @@ def load_encoder_state(encoder: SparseUNet4D, state: dict[str, Tensor], where: P
 
 
 def _load_any(path: Path) -> Any:
-    if not path.is_file():
-        raise InitError(f"{path}: no such checkpoint or encoder file")
-    try:
-        return torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise InitError(f"{path}: not a readable torch file ({type(exc).__name__}: {exc})") from exc
+    return safe_load(path, "checkpoint or encoder", InitError)
 
 
 def encoder_weights(path: str | Path) -> tuple[dict[str, Tensor], dict[str, Any] | None, str]:
@@ -125,7 +120,7 @@ def encoder_weights(path: str | Path) -> tuple[dict[str, Tensor], dict[str, Any]
 
     Accepts an ``export-encoder`` file (:func:`read_export`), a pre-training Lightning
     checkpoint (keys ``encoder.*``) or a fine-tuning checkpoint (keys ``net.encoder.*``); heads and
-    decoders are dropped. Checkpoints are pickles: load only files you trust.
+    decoders are dropped. Loaded safely (:func:`~topmos.mos.torchfile.safe_load`).
     """
     path = Path(path)
     obj = _load_any(path)
@@ -133,7 +128,7 @@ def encoder_weights(path: str | Path) -> tuple[dict[str, Tensor], dict[str, Any]
         raise InitError(f"{path}: expected a checkpoint mapping, got {type(obj).__name__}")
     if obj.get("format") == EXPORT_FORMAT:
         try:
-            exp = read_export(path)
+            exp = check_export(obj, path)
         except ExportError as exc:
             raise InitError(str(exc)) from exc
         return dict(exp["state_dict"]), dict(exp["config"]), "encoder export"

@@ -9,6 +9,8 @@ validation uses the same :func:`update_metrics`.
 
 from __future__ import annotations
 
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -17,7 +19,7 @@ import torch
 from torch import Tensor
 from torch.utils.data import DataLoader
 
-from topmos.config import DataSettings
+from topmos.config import ConfigError, DataSettings
 from topmos.data.scan import Sequence
 from topmos.evaluation.metrics import MOSMetrics, MOSReport
 from topmos.io import Progress
@@ -31,12 +33,31 @@ class ScanWriter(Protocol):
     def write(self, sequence: str, index: int, pred: np.ndarray) -> Path: ...
 
 
+#: CPU threads of the network at inference (evaluate, predict) when neither ``--threads`` nor the
+#: checkpoint's ``train.cpu_threads`` says otherwise: one thread was the fastest and by far the
+#: most robust choice beside other CPU load in the measurement of docs/reliability.md
+DEFAULT_INFERENCE_THREADS = 1
+
+
+@contextmanager
+def cpu_threads(threads: int | None = None, configured: int | None = None) -> Iterator[int]:
+    """Run the block with ``threads`` torch CPU threads (else ``configured``, else
+    :data:`DEFAULT_INFERENCE_THREADS`); yields the number used and restores the previous one."""
+    n = int(threads or configured or DEFAULT_INFERENCE_THREADS)
+    before = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield n
+    finally:
+        torch.set_num_threads(before)
+
+
 def resolve_device(device: str = "auto") -> torch.device:
     """``auto`` -> CUDA when available, else CPU."""
     if device == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
     if device.startswith("cuda") and not torch.cuda.is_available():
-        raise RuntimeError(f"device {device!r} requested but torch sees no CUDA device")
+        raise ConfigError(f"--device {device!r} requested but torch sees no CUDA device")
     return torch.device(device)
 
 

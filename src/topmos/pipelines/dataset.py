@@ -12,9 +12,10 @@ import matplotlib
 import numpy as np
 
 from topmos.data.classes import CLASS_GROUP, CLASS_NAMES, GROUPS, MOS_MOVING, MOS_UNKNOWN
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.scan import Sequence
-from topmos.io import Progress, ProgressArg
+from topmos.io import Progress, ProgressArg, check_output_file
 from topmos.viz.bev import plot_scan_bev
 
 
@@ -160,10 +161,15 @@ def show_scan(
 ) -> Path:
     """A bird's-eye view of scan ``scan`` of ``sequence`` with labels and boxes, written to
     ``out``; unlabelled data (custom scans, the KITTI test split) are coloured by height."""
+    check_output_file(out, "picture")
     if color_by not in ("mos", "class"):
         raise ValueError(f"color_by must be mos or class, got {color_by!r}")
     ds = open_dataset(path, kind, **(options or {}))
     seq = ds.sequence(sequence)
+    if not 0 <= scan < len(seq):
+        raise DatasetError(
+            f"{ds.root}: --scan {scan}: sequence {seq.name!r} has scans 0..{len(seq) - 1}"
+        )
     s = seq[scan]
     colors = None
     if (color_by == "mos" and s.mos is None) or (color_by == "class" and s.semantic is None):

@@ -25,15 +25,17 @@ from typing import Any
 
 import numpy as np
 
+from topmos.config import ConfigError
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.scan import Sequence
 from topmos.evaluation.metrics import MOSReport, point_outcomes
 from topmos.evaluation.predictions import PredictionWriter, write_npy_prediction
-from topmos.io import atomic_write
+from topmos.io import atomic_write, check_output_dir
 from topmos.models.mos_head import MOSNet
 from topmos.mos.checkpoint import load_mos_checkpoint
 from topmos.mos.dataset import sample_keyframes
-from topmos.mos.evaluate import evaluate_model, resolve_device
+from topmos.mos.evaluate import cpu_threads, evaluate_model, resolve_device
 from topmos.viz.mos import plot_mos_bev
 
 #: splits tried, in order, when no test split is named (nuScenes / KITTI: "val"; synthetic: "test")
@@ -56,11 +58,13 @@ class EvaluationResult:
 
 @dataclass
 class PredictResult:
-    """What :func:`predict_folder` wrote; ``scans_per_s`` counts model + I/O time."""
+    """What :func:`predict_folder` wrote (each path once); ``scans_per_s`` counts model + I/O
+    time; ``threads``: the CPU threads the network ran with."""
 
     num_scans: int
     seconds: float
     paths: list[Path]
+    threads: int = 1
 
     @property
     def scans_per_s(self) -> float:
@@ -78,13 +82,15 @@ def resolve_test_split(dataset: Any, split: str | None = None) -> str:
     names = dataset.split_names()
     if split is not None:
         if split not in names:
-            raise ValueError(f"{dataset.root}: unknown split {split!r}; known: {', '.join(names)}")
+            raise DatasetError(
+                f"{dataset.root}: unknown split {split!r}; known: {', '.join(names)}"
+            )
         return split
     for cand in TEST_SPLIT_ORDER:
         if cand in names and dataset.split_sequence_names(cand):
             if _is_labelled(dataset.sequences(cand)[:1]):
                 return cand
-    raise ValueError(
+    raise DatasetError(
         f"{dataset.root}: no labelled test split found (tried {', '.join(TEST_SPLIT_ORDER)}; "
         f"splits: {', '.join(names)}); name one with --split"
     )
@@ -146,15 +152,19 @@ def evaluate_checkpoint(
     console: Any = None,
     net: MOSNet | None = None,
     config: Any = None,
+    threads: int | None = None,
 ) -> EvaluationResult:
     """Evaluate a ``topmos finetune`` checkpoint on ``split`` of the dataset at ``data_path``.
 
     split: None = :func:`resolve_test_split`. out_dir: where ``metrics.json``, ``predictions/`` and
     ``pictures/`` go (None: nothing written; predictions and pictures need it). max_scans: a
     seeded subset of the split's scans (smoke runs). ``net``/``config`` skip loading (already
-    loaded by the caller).
+    loaded by the caller). threads: CPU threads of the network (:func:`cpu_threads`).
     """
     checkpoint = Path(checkpoint)
+    if (write_predictions or pictures > 0) and out_dir is None:
+        raise ConfigError("writing predictions or pictures needs an output folder (--out)")
+    out = check_output_dir(out_dir, "evaluation folder") if out_dir is not None else None
     if net is None or config is None:
         net, config = load_mos_checkpoint(checkpoint, engine=engine)
     data = config.data
@@ -162,10 +172,7 @@ def evaluate_checkpoint(
     split = resolve_test_split(dataset, split)
     sequences = dataset.sequences(split)
     if not sequences:
-        raise ValueError(f"{data_path}: split {split!r} has no sequences on disk")
-    if (write_predictions or pictures > 0) and out_dir is None:
-        raise ValueError("writing predictions or pictures needs an output folder (--out)")
-    out = Path(out_dir) if out_dir is not None else None
+        raise DatasetError(f"{data_path}: split {split!r} has no sequences on disk")
     keyframes = sample_keyframes(sequences, max_scans, config.train.seed, salt=2)
     keys = [(sequences[s].name, k) for s, k in keyframes]
     wanted = picture_keys(keys, pictures)
@@ -174,21 +181,22 @@ def evaluate_checkpoint(
         layout = "kitti" if dataset.kind == "kitti" else "npy"
         writer = PredictionWriter(out / "predictions", layout=layout)  # type: ignore[operator]
     t0 = time.perf_counter()
-    report, kept, n = evaluate_model(
-        net,
-        sequences,
-        data,
-        threshold=config.loss.threshold,
-        batch_size=batch_size,
-        num_workers=num_workers,
-        device=resolve_device(device),
-        keyframes=keyframes,
-        writer=writer,
-        keep=set(wanted),
-        progress=progress,
-        description=f"evaluate {split}",
-        console=console,
-    )
+    with cpu_threads(threads, config.train.cpu_threads):
+        report, kept, n = evaluate_model(
+            net,
+            sequences,
+            data,
+            threshold=config.loss.threshold,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            device=resolve_device(device),
+            keyframes=keyframes,
+            writer=writer,
+            keep=set(wanted),
+            progress=progress,
+            description=f"evaluate {split}",
+            console=console,
+        )
     seconds = time.perf_counter() - t0
     result = EvaluationResult(
         report=report,
@@ -227,6 +235,21 @@ def evaluate_checkpoint(
     return result
 
 
+def duplicate_stems(sequences: list[Sequence]) -> list[tuple[Path, Path]]:
+    """Pairs of scan files of one folder with the same name but another suffix (``x.bin``,
+    ``x.pcd``): their masks would both be ``predictions/x.npy``."""
+    pairs = []
+    for s in sequences:
+        seen: dict[str, Path] = {}
+        for f in getattr(s, "files", None) or []:
+            f = Path(f)
+            if f.stem in seen:
+                pairs.append((seen[f.stem], f))
+            else:
+                seen[f.stem] = f
+    return pairs
+
+
 def predict_folder(
     checkpoint: str | Path,
     scans_dir: str | Path,
@@ -237,18 +260,31 @@ def predict_folder(
     engine: str | None = None,
     progress: bool = True,
     console: Any = None,
+    threads: int | None = None,
     **options: Any,
 ) -> PredictResult:
     """Moving masks for every scan of a custom scan folder (or a folder of such folders).
 
     For each sequence folder ``F`` with scans ``F/<name>.<ext>``, writes ``F/predictions/<name>.npy``
     (int8 per point, input order: 1 moving, 0 static, -1 not predicted: outside the crop or inside
-    ``min_range`` of the model's config). ``options`` go to the reader (``poses``, ...).
+    ``min_range`` of the model's config). ``options`` go to the reader (``poses``, ...). Two scans
+    of a folder with the same name (``x.bin`` and ``x.pcd``) are a DatasetError: their masks would
+    overwrite each other. threads: CPU threads of the network (:func:`cpu_threads`).
     """
-    net, config = load_mos_checkpoint(checkpoint, engine=engine)
     dataset = open_dataset(scans_dir, kind=kind, **options)
     sequences = dataset.sequences(None)
-    paths: list[Path] = []
+    clashes = duplicate_stems(sequences)
+    if clashes:
+        a, b = clashes[0]
+        more = f" (and {len(clashes) - 1} more pairs)" if len(clashes) > 1 else ""
+        raise DatasetError(
+            f"{b}: has the same name as {a.name}{more}; both masks would be "
+            f"predictions/{a.stem}.npy. Rename or move one of them"
+        )
+    for s in sequences:
+        check_output_dir(Path(s.folder) / "predictions", "predictions folder")
+    net, config = load_mos_checkpoint(checkpoint, engine=engine)
+    written: dict[Path, None] = {}
 
     class _NextToInput:
         """A prediction writer that puts each mask next to the scan file it belongs to."""
@@ -261,23 +297,26 @@ def predict_folder(
             files = getattr(s, "files", None)
             folder = getattr(s, "folder", None)
             if files is None or folder is None:
-                raise ValueError(f"{scans_dir}: sequence {seq!r} is not a folder of scan files")
+                raise DatasetError(f"{scans_dir}: sequence {seq!r} is not a folder of scan files")
             path = Path(folder) / "predictions" / f"{Path(files[idx]).stem}.npy"
-            paths.append(write_npy_prediction(path, state))
+            written[write_npy_prediction(path, state)] = None
             return path
 
     t0 = time.perf_counter()
-    _, _, n = evaluate_model(
-        net,
-        sequences,
-        config.data,
-        threshold=config.loss.threshold,
-        batch_size=batch_size,
-        num_workers=num_workers,
-        device=resolve_device(device),
-        writer=_NextToInput(),
-        progress=progress,
-        description="predict",
-        console=console,
+    with cpu_threads(threads, config.train.cpu_threads) as n_threads:
+        _, _, n = evaluate_model(
+            net,
+            sequences,
+            config.data,
+            threshold=config.loss.threshold,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            device=resolve_device(device),
+            writer=_NextToInput(),
+            progress=progress,
+            description="predict",
+            console=console,
+        )
+    return PredictResult(
+        num_scans=n, seconds=time.perf_counter() - t0, paths=list(written), threads=n_threads
     )
-    return PredictResult(num_scans=n, seconds=time.perf_counter() - t0, paths=paths)

@@ -3,21 +3,23 @@ picture of one keyframe's overlap samples (``topmos show-overlap``)."""
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from topmos.config import PreprocessConfig
+from topmos.config import ConfigError, PreprocessConfig
 from topmos.data.overlap.cache import OverlapCache
 from topmos.data.overlap.compute import compute_entry
 from topmos.data.overlap.format import CachedOverlap, CacheError, write_manifest
 from topmos.data.overlap.preprocess import PreprocessReport, preprocess
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.sample import SampleBuilder
 from topmos.data.scan import Sequence
-from topmos.io import ProgressArg
+from topmos.io import ProgressArg, atomic_write
 from topmos.viz.overlap import plot_overlap_bev
 
 
@@ -34,6 +36,33 @@ class DatasetSelection:
     def sequences(self) -> list[Sequence]:
         ds = open_dataset(self.path, self.kind, **(self.options or {}))
         return ds.sequences(self.split)
+
+    def to_dict(self) -> dict[str, Any]:
+        return {
+            "path": str(self.path),
+            "kind": self.kind,
+            "split": self.split,
+            "options": {
+                k: v if isinstance(v, bool | int | float | None) else str(v)
+                for k, v in (self.options or {}).items()
+            },
+        }
+
+
+#: the dataset a cache was last built from (``--verify`` checks the inputs against it)
+SOURCE_FILE = "source.json"
+
+
+def read_source(cache: str | Path) -> DatasetSelection | None:
+    """The :class:`DatasetSelection` recorded in a cache's ``source.json`` (None: none there)."""
+    path = Path(cache) / SOURCE_FILE
+    if not path.is_file():
+        return None
+    try:
+        d = json.loads(path.read_text())
+        return DatasetSelection(Path(d["path"]), d.get("kind"), d.get("split"), d.get("options"))
+    except (OSError, ValueError, KeyError, TypeError) as exc:
+        raise CacheError(f"{path}: unreadable ({exc}); delete it or pass DATA") from exc
 
 
 @dataclass
@@ -58,9 +87,10 @@ def run_preprocess(
     """Pre-process the sequences of ``data`` into the cache folder ``out`` (this shard's share;
     see :func:`topmos.data.overlap.preprocess.preprocess`)."""
     if shard >= num_shards:
-        raise ValueError(f"shard {shard} must be < num_shards {num_shards}")
+        raise ConfigError(f"shard {shard} must be < num_shards {num_shards}")
+    sequences = data.sequences()
     report = preprocess(
-        data.sequences(),
+        sequences,
         out,
         config,
         workers=workers,
@@ -69,29 +99,37 @@ def run_preprocess(
         overwrite=overwrite,
         progress=progress,
     )
+    atomic_write(Path(out) / SOURCE_FILE, json.dumps(data.to_dict(), indent=1) + "\n")
     return PreprocessResult(report, write_manifest(out))
 
 
 @dataclass
 class VerifyResult:
-    """The problems :func:`verify_cache` found (empty: fine), the valid entries and the manifest
-    rebuilt from them."""
+    """The problems :func:`verify_cache` found (empty: fine), the valid entries, the manifest
+    rebuilt from them, and the dataset the inputs were checked against (None: not checked)."""
 
     problems: list[str]
     entries: int
     manifest: dict[str, Any]
+    checked_against: DatasetSelection | None = None
 
 
 def verify_cache(cache_path: str | Path, data: DatasetSelection | None = None) -> VerifyResult:
-    """Decode and check every entry of a cache; with ``data``, also report its keyframes that
-    have no entry. Rewrites the manifest from the valid entries."""
+    """Decode and check every entry of a cache and the fingerprints of their input scans against
+    ``data`` (default: the dataset of the cache's ``source.json``, if it still exists); report
+    the dataset's keyframes that have no entry. Rewrites the manifest from the valid entries."""
     cache = OverlapCache(cache_path)
-    expected = None
+    if data is None:
+        data = read_source(cache_path)
+        if data is not None and not data.path.is_dir():
+            data = None  # the dataset moved: only the entries themselves can be checked
+    expected = sequences = None
     if data is not None:
+        sequences = data.sequences()
         window = cache.window
-        expected = [(s.name, k) for s in data.sequences() for k in window.keyframes(len(s))]
-    problems = cache.verify(expected)
-    return VerifyResult(problems, len(cache.keyframes()), cache.manifest())
+        expected = [(s.name, k) for s in sequences for k in window.keyframes(len(s))]
+    problems = cache.verify(expected, sequences)
+    return VerifyResult(problems, len(cache.keyframes()), cache.manifest(), data)
 
 
 @dataclass
@@ -115,27 +153,28 @@ def show_overlap(
     """A BEV of one keyframe's overlap samples coloured free / occupied / unknown.
 
     The samples come from the cache folder ``cache`` or are computed with ``config``; ``slot``
-    shows one adjacent scan only. ValueError / CacheError name what is wrong.
+    shows one adjacent scan only. DatasetError / ConfigError / CacheError name what is wrong.
     """
     seqs = data.sequences()
     if not seqs:
-        raise ValueError(f"{data.path}: no sequences")
+        raise DatasetError(f"{data.path}: no sequences")
     by = {s.name: s for s in seqs}
     if sequence is not None and sequence not in by:
-        raise ValueError(f"{data.path}: no sequence {sequence!r}; have {', '.join(by)}")
+        raise DatasetError(f"{data.path}: no sequence {sequence!r}; have {', '.join(by)}")
     seq = by[sequence] if sequence is not None else seqs[0]
     entry: CachedOverlap | None = None
     if cache is not None:
         c = OverlapCache(cache)
         config = c.config
         entry = c.load(seq.name, scan)
+        c.check_inputs([seq], [(seq.name, scan)], data=data.path)  # drawn over today's scans
     config = config or PreprocessConfig()
     builder = SampleBuilder.from_window(seq, config.window.for_targets())
     if not 0 <= scan < len(builder):
-        raise ValueError(f"sequence {seq.name!r}: scan {scan} out of range (0..{len(builder) - 1})")
+        raise ConfigError(f"--scan {scan}: sequence {seq.name!r} has scans 0..{len(builder) - 1}")
     sample = builder[scan]
     if slot is not None and not 0 <= slot < len(sample.adjacent):
-        raise ValueError(f"slot {slot}: the keyframe has {len(sample.adjacent)} adjacent scans")
+        raise ConfigError(f"--slot {slot}: the keyframe has {len(sample.adjacent)} adjacent scans")
     if entry is None:
         theta = config.beam_divergence or seq.beam_divergence
         if not theta:

@@ -4,7 +4,8 @@ Run directory layout (``out_dir``)::
 
     config.yaml          the resolved PretrainConfig (written before training starts)
     ckpt/epoch*.ckpt     one checkpoint per epoch (Lightning writes them atomically)
-    ckpt/last.ckpt       the latest one; ``resume=True`` continues from it
+    ckpt/last.ckpt       the latest one; ``resume=True`` continues from it (or ``resume=PATH``
+                         from any checkpoint of the run)
     csv/version_N/metrics.csv   CSV log of the N-th start (steps and epoch means)
     tensorboard/         TensorBoard events
 
@@ -26,17 +27,17 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
-import yaml
 from lightning.pytorch.callbacks import ModelCheckpoint
 from lightning.pytorch.loggers import CSVLogger, TensorBoardLogger
 from lightning.pytorch.utilities import rank_zero_only
 
-from topmos.config import PretrainConfig
-from topmos.io import atomic_write
+from topmos.config import ConfigError, PretrainConfig
+from topmos.io import atomic_write, check_output_dir
 from topmos.training.datamodule import PretrainDataModule
 from topmos.training.module import PretrainModule, SamplesPerSecond
 from topmos.training.trainer import (
     CKPT_DIR,
+    check_resume,
     last_checkpoint,
     make_trainer,
     prepare_run,
@@ -61,43 +62,49 @@ def run_pretrain(
     cache_path: str | Path | None,
     out_dir: str | Path,
     method: str | None = None,
-    resume: bool = False,
+    resume: bool | str | Path = False,
     devices: int = 1,
     num_nodes: int = 1,
     accelerator: str = "auto",
     extra_callbacks: list[L.Callback] | None = None,
     sequences: list[Any] | None = None,
     cache: Any | None = None,
+    allow_partial: bool = False,
 ) -> PretrainResult:
     """Pre-train the encoder with ``config.method`` on ``data_path``; see the module docstring.
 
     ``method`` (optional) must agree with ``config.method``. ``sequences`` / ``cache`` replace
     ``data_path`` / ``cache_path`` with in-memory objects (simulator output, tests; single
     process or DDP with a launcher that imports them itself). ``resume`` continues from
-    ``out_dir/ckpt/last.ckpt`` (step count, optimiser, schedule); without it, an ``out_dir`` that
-    already holds checkpoints is refused. Returns a :class:`PretrainResult`.
+    ``out_dir/ckpt/last.ckpt`` (True) or from the checkpoint file it names (step count, optimiser,
+    schedule), validated before Lightning opens it (:func:`~topmos.training.trainer.check_resume`);
+    without it, an ``out_dir`` that already holds checkpoints is refused. An overlap cache must
+    cover every keyframe of the run (``allow_partial``: train on those it covers) and its entries
+    must have been computed from the data as they are now (their input fingerprints). Returns a
+    :class:`PretrainResult`.
     """
     if method is not None and method != config.method:
-        raise ValueError(
+        raise ConfigError(
             f"method {method!r} does not match the config's method {config.method!r}; "
             "build the config for the method you run (topmos.config.build('pretrain', ...))"
         )
     if devices < 1 or num_nodes < 1:
-        raise ValueError(f"devices and num_nodes must be >= 1, got {devices} and {num_nodes}")
-    run_dir = Path(out_dir)
+        raise ConfigError(f"devices and num_nodes must be >= 1, got {devices} and {num_nodes}")
+    run_dir = check_output_dir(out_dir, "run folder")
     ckpt_path = resume_checkpoint(run_dir, resume)
-    saved = run_dir / "config.yaml"
-    if ckpt_path is not None and saved.is_file():
-        before = (yaml.safe_load(saved.read_text()) or {}).get("method")
-        if before is not None and before != config.method:
-            raise ValueError(
-                f"{saved}: this run pre-trains {before!r}, cannot resume it as {config.method!r}"
-            )
+    if ckpt_path is not None:  # validated (safely loaded, checksum, same method) before Lightning
+        check_resume(ckpt_path, "pretrain", method=config.method)
     acc, precision = prepare_run(config.train, accelerator, devices)
 
     module = PretrainModule(config)
     datamodule = PretrainDataModule(
-        config, module.task, data_path, cache_path, sequences=sequences, cache=cache
+        config,
+        module.task,
+        data_path,
+        cache_path,
+        sequences=sequences,
+        cache=cache,
+        allow_partial=allow_partial,
     )
     datamodule.setup("fit")
     n_items = len(datamodule.dataset)
@@ -136,8 +143,11 @@ def run_pretrain(
     )
     if trainer.is_global_zero:
         atomic_write(run_dir / "config.yaml", config.to_yaml())
-    _announce(config, module, n_items, devices, num_nodes, acc, precision, run_dir, ckpt_path)
-    trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path)
+    coverage = datamodule.dataset.coverage
+    _announce(
+        config, module, n_items, devices, num_nodes, acc, precision, run_dir, ckpt_path, coverage
+    )
+    trainer.fit(module, datamodule=datamodule, ckpt_path=ckpt_path, weights_only=True)
 
     metrics = {k: float(v) for k, v in trainer.callback_metrics.items() if v.numel() == 1}
     return PretrainResult(
@@ -160,8 +170,15 @@ def _announce(
     precision: str,
     run_dir: Path,
     ckpt_path: Path | None,
+    coverage: tuple[int, int] | None = None,
 ) -> None:
     t = config.train
+    cover = ""
+    if coverage is not None and coverage[0] < coverage[1]:
+        cover = (
+            f" (PARTIAL cache: {coverage[0]} of {coverage[1]} selected keyframes, "
+            f"{100 * coverage[0] / max(coverage[1], 1):.1f} %, --allow-partial)"
+        )
     world = devices * num_nodes
     per_rank = -(-n_items // world)
     batches = math.ceil(per_rank / t.batch_size)
@@ -176,7 +193,7 @@ def _announce(
         f"pretrain {config.method} [{config.profile}] -> {run_dir}\n"
         f"  encoder: plan {config.model.plan}, engine {module.encoder.engine}, d={config.model.out_dim}, "
         f"{n_params / 1e6:.2f} M parameters (incl. decoder)\n"
-        f"  data: {n_items} keyframes; {config.data.window.n_input} input scans, "
+        f"  data: {n_items} keyframes{cover}; {config.data.window.n_input} input scans, "
         f"{config.data.window.n_past} past + {config.data.window.n_future} future adjacent\n"
         f"  {accelerator} x {devices} device(s) x {num_nodes} node(s), precision {precision}\n"
         f"  batch {t.batch_size} per device x {world} process(es) x {t.accumulate_grad_batches} "

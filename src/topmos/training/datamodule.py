@@ -30,6 +30,8 @@ from torch.utils.data import DataLoader, Dataset, Sampler
 
 from topmos.config import DataSettings, PretrainConfig
 from topmos.data.overlap.cache import OverlapCache
+from topmos.data.overlap.format import CacheError
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_sequences
 from topmos.data.sample import KeyframeSamples
 from topmos.data.scan import Sequence
@@ -44,7 +46,8 @@ class PretrainDataset(KeyframeSamples, Dataset):
     sequences: the sequences to draw keyframes from.
     task: the pre-training method (only its numpy ``make_targets`` runs here).
     keyframes: (sequence position, scan index) pairs; default: the window's keyframes
-        (:meth:`SampleWindow.keyframes`), intersected with the cache's entries.
+        (:meth:`SampleWindow.keyframes`); with a cache they must all have an entry (CacheError
+        with the coverage otherwise) unless ``allow_partial`` (then the covered ones are used).
     cache: an overlap cache with ``load(sequence_name, index)`` (methods that need one).
     """
 
@@ -57,9 +60,11 @@ class PretrainDataset(KeyframeSamples, Dataset):
         seed: int = 0,
         cache: Any | None = None,
         keyframes: list[tuple[int, int]] | None = None,
+        allow_partial: bool = False,
+        data_path: str | Path | None = None,
     ):
         if task.needs_overlap_cache and cache is None:
-            raise ValueError(
+            raise CacheError(
                 f"method {task.name!r} needs the overlap cache: run `topmos preprocess DATA --out "
                 "CACHE` and pass --cache CACHE"
             )
@@ -69,11 +74,14 @@ class PretrainDataset(KeyframeSamples, Dataset):
         self.augment = augment
         self.seed = int(seed)
         self.cache = cache
+        self.allow_partial = allow_partial
+        self.data_path = data_path
+        self.coverage: tuple[int, int] | None = None  # (covered, selected) keyframes of the cache
         if keyframes is None:
             keyframes = self._default_keyframes()
         if not keyframes:
             w = data.window
-            raise ValueError(
+            raise DatasetError(
                 "no training keyframes: the sequences are shorter than the input + adjacent "
                 f"window ({w.n_input} input, {w.n_past} past, {w.n_future} future scans, "
                 f"stride {w.stride}) or the cache has no entries for them"
@@ -81,14 +89,20 @@ class PretrainDataset(KeyframeSamples, Dataset):
         super().__init__(sequences, data.window, keyframes)
 
     def _default_keyframes(self) -> list[tuple[int, int]]:
-        keys: list[tuple[int, int]] = []
-        cached = None
+        keys = [
+            (s, k)
+            for s, seq in enumerate(self.sequences)
+            for k in self.data.window.keyframes(len(seq))
+        ]
         if self.task.needs_overlap_cache and self.cache is not None:
-            cached = set(self.cache.keyframes())
-        for s, seq in enumerate(self.sequences):
-            for k in self.data.window.keyframes(len(seq)):
-                if cached is None or (seq.name, k) in cached:
-                    keys.append((s, k))
+            names = [(self.sequences[s].name, k) for s, k in keys]
+            check = getattr(self.cache, "check_coverage", None)
+            if check is not None:  # an OverlapCache: a partial one only when allowed
+                covered = set(check(names, self.allow_partial, self.data_path))
+            else:  # a cache object of a test or a program: what it has
+                covered = set(self.cache.keyframes())
+            keys = [key for key, name in zip(keys, names, strict=True) if name in covered]
+            self.coverage = (len(keys), len(names))
         if self.data.max_samples is not None and len(keys) > self.data.max_samples:
             rng = np.random.default_rng([self.seed, 7])
             pick = np.sort(rng.choice(len(keys), self.data.max_samples, replace=False))
@@ -198,10 +212,12 @@ class PretrainDataModule(L.LightningDataModule):
         cache_path: str | Path | None = None,
         sequences: list[Sequence] | None = None,
         cache: Any | None = None,
+        allow_partial: bool = False,
     ):
         super().__init__()
         if data_path is None and sequences is None:
             raise ValueError("PretrainDataModule: give data_path or sequences")
+        self.allow_partial = allow_partial
         self.config = config
         self.task = task
         self.data_path = Path(data_path) if data_path is not None else None
@@ -221,14 +237,26 @@ class PretrainDataModule(L.LightningDataModule):
         cache = self._cache
         if self.task.needs_overlap_cache and cache is None:
             if self.cache_path is None:
-                raise ValueError(
+                raise CacheError(
                     f"method {cfg.method!r} needs the overlap cache: pass --cache CACHE "
                     "(made by `topmos preprocess`)"
                 )
             cache = open_overlap_cache(self.cache_path, cfg.data)
         self.dataset = PretrainDataset(
-            seqs, self.task, cfg.data, cfg.augment.build(), seed=cfg.train.seed, cache=cache
+            seqs,
+            self.task,
+            cfg.data,
+            cfg.augment.build(),
+            seed=cfg.train.seed,
+            cache=cache,
+            allow_partial=self.allow_partial,
+            data_path=self.data_path,
         )
+        if self.task.needs_overlap_cache and hasattr(cache, "check_inputs"):
+            # no training on targets of an old trajectory: every entry used must have been
+            # computed from the scans (points and poses) the data hold now
+            keys = [(seqs[s].name, k) for s, k in self.dataset.keyframes]
+            cache.check_inputs(seqs, keys, data=self.data_path, progress=cfg.train.progress_bar)
 
     def train_dataloader(self) -> DataLoader:
         assert self.dataset is not None, "setup() first"

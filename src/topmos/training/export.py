@@ -1,7 +1,8 @@
 """Export the pre-trained encoder from a Lightning checkpoint, and load it back.
 
 The export file (``torch.save``, loadable with ``weights_only=True``) is the encoder's own
-:meth:`~topmos.models.encoder.SparseUNet4D.export` mapping::
+:meth:`~topmos.models.encoder.SparseUNet4D.export` mapping plus its content checksum
+(:mod:`topmos.mos.torchfile`)::
 
     {"format": "topmos.encoder", "version": 1,
      "config": EncoderConfig as a plain dict,      # rebuilds the exact network
@@ -17,12 +18,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
-
 from topmos.config import EncoderConfig
-from topmos.io import atomic_write
+from topmos.io import check_output_file
 from topmos.models.encoder import EXPORT_FORMAT, EXPORT_VERSION, SparseUNet4D
 from topmos.mos.checkpoint import ExportError, load_encoder_state
+from topmos.mos.torchfile import safe_load, save
 
 ENCODER_PREFIX = "encoder."
 
@@ -47,15 +47,11 @@ def export_encoder(ckpt_path: str | Path, out_path: str | Path) -> Path:
     """Write the encoder of a pre-training checkpoint to ``out_path`` (atomically).
 
     ``ckpt_path``: a ``.ckpt`` file, or a run / ``ckpt`` folder (its ``last.ckpt``). Returns the
-    output path. Checkpoints are pickles: load only files you trust.
+    output path. The checkpoint is loaded safely (``weights_only=True``, checksum verified) and
+    the export carries its own content checksum (:mod:`topmos.mos.torchfile`).
     """
     ckpt = find_checkpoint(ckpt_path)
-    try:
-        obj = torch.load(ckpt, map_location="cpu", weights_only=False)
-    except Exception as exc:  # noqa: BLE001 - any unpickling failure means a bad file
-        raise ExportError(
-            f"{ckpt}: not a readable checkpoint ({type(exc).__name__}: {exc})"
-        ) from exc
+    obj = safe_load(ckpt, "checkpoint", ExportError)
     if not isinstance(obj, dict) or "state_dict" not in obj:
         raise ExportError(f"{ckpt}: not a Lightning checkpoint (no 'state_dict')")
     hparams = obj.get("hyper_parameters") or {}
@@ -91,4 +87,4 @@ def export_encoder(ckpt_path: str | Path, out_path: str | Path) -> Path:
             "epoch": int(obj.get("epoch", -1)),
         },
     }
-    return atomic_write(out_path, lambda f: torch.save(out, f))
+    return save(out, check_output_file(out_path))

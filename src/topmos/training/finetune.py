@@ -9,7 +9,8 @@ Steps 2-4 of the protocol (step 1, the few-shot split, and step 5, the test, are
 3. Training: binary cross-entropy on the subset's labelled points, Adam with a step decay.
 4. After every validation, ``best_recall_obj.ckpt`` and ``best_iou_wo.ckpt`` are replaced when
    their metric improved (a separate best checkpoint per metric, as the paper's tables);
-   ``last.ckpt`` is always replaced (``resume=True`` continues from it).
+   ``last.ckpt`` is always replaced (``resume=True`` continues from it, ``resume=PATH`` from any
+   checkpoint of the run; validated before Lightning opens it).
 
 Run directory (``out_dir``)::
 
@@ -19,7 +20,8 @@ Run directory (``out_dir``)::
     ckpt/best_recall_obj.ckpt  best validation Recall_obj so far (atomic)
     ckpt/best_iou_wo.ckpt      best validation IoU_w/o so far (atomic)
     ckpt/selection.json        epoch, step and value of each best checkpoint, validation history
-    metrics.csv                CSV log (train loss and IoU, validation metrics, lr)
+    metrics.csv                CSV log (train loss and IoU, validation metrics, lr); a resumed run
+                               appends to it
     test/best_<metric>/metrics.json   test-split report of each selected checkpoint
     summary.json               everything above in one file
 """
@@ -33,19 +35,27 @@ from pathlib import Path
 from typing import Any
 
 import lightning as L
-from lightning.pytorch.loggers import CSVLogger
 from torch.utils.data import DataLoader
 
 from topmos.config import SELECTION_METRICS, FinetuneConfig
+from topmos.data.readers import DatasetError
 from topmos.data.scan import Sequence
 from topmos.evaluation.metrics import MOSReport
-from topmos.io import atomic_path, atomic_write
+from topmos.io import atomic_path, atomic_write, check_output_dir
 from topmos.mos.checkpoint import init_encoder
 from topmos.mos.dataset import MOSCollate, MOSDataset, sample_keyframes
+from topmos.training.csvlog import AppendingCSVLogger
 from topmos.training.datamodule import EpochSampler, seed_worker
 from topmos.training.fewshot import FewShotSplit
 from topmos.training.mos_module import MOSModule
-from topmos.training.trainer import CKPT_DIR, LAST, make_trainer, prepare_run, resume_checkpoint
+from topmos.training.trainer import (
+    CKPT_DIR,
+    LAST,
+    check_resume,
+    make_trainer,
+    prepare_run,
+    resume_checkpoint,
+)
 
 
 def best_name(metric: str) -> str:
@@ -145,7 +155,7 @@ def fit_mos(
     val_seqs: list[Sequence],
     out_dir: str | Path,
     init: str | Path | None = None,
-    resume: bool = False,
+    resume: bool | str | Path = False,
     split: FewShotSplit | None = None,
     devices: int = 1,
     accelerator: str = "auto",
@@ -162,11 +172,13 @@ def fit_mos(
     from rich.markup import escape
 
     console = console or Console()
-    run_dir = Path(out_dir)
+    run_dir = check_output_dir(out_dir, "run folder")
     ckpt_dir = run_dir / CKPT_DIR
     ckpt_path = resume_checkpoint(run_dir, resume)
+    if ckpt_path is not None:  # validated (safely loaded, checksum, a fine-tuning run) first
+        check_resume(ckpt_path, "finetune")
     if not train_seqs or not val_seqs:
-        raise ValueError("fine-tuning needs at least one training and one validation sequence")
+        raise DatasetError("fine-tuning needs at least one training and one validation sequence")
     run_dir.mkdir(parents=True, exist_ok=True)
     if split is None:
         names = [s.name for s in train_seqs]
@@ -218,7 +230,8 @@ def fit_mos(
         callbacks=[best_cb],
         extra_callbacks=extra_callbacks,
         check_val_every_n_epoch=config.val_every_n_epochs,
-        logger=CSVLogger(save_dir=run_dir, name="", version=""),
+        # a resumed run appends to metrics.csv (Lightning's CSVLogger would delete it)
+        logger=AppendingCSVLogger(save_dir=run_dir, name="", version=""),
         enable_checkpointing=False,
     )
     # ranks are known once the trainer exists (under DDP each process builds its own loaders)
@@ -242,7 +255,7 @@ def fit_mos(
         num_workers=workers,
         pin_memory=acc == "gpu",
     )
-    trainer.fit(module, train_loader, val_loader, ckpt_path=ckpt_path)
+    trainer.fit(module, train_loader, val_loader, ckpt_path=ckpt_path, weights_only=True)
     # the final state is always validated (max_steps or val_every_n_epochs may skip it)
     if not best_cb.history or best_cb.history[-1]["step"] != trainer.global_step:
         trainer.validate(module, val_loader, verbose=False)

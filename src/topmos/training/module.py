@@ -22,6 +22,7 @@ from torch import Tensor
 
 from topmos.config import PretrainConfig
 from topmos.models.encoder import SparseUNet4D
+from topmos.mos.torchfile import stamp
 from topmos.pretext.registry import get_pretext, pretext_settings
 from topmos.training.schedule import warmup_cosine
 
@@ -38,6 +39,11 @@ class PretrainModule(L.LightningModule):
         self.encoder = SparseUNet4D(self.cfg.model)
         task_cls = get_pretext(self.cfg.method)
         self.task = task_cls(feature_dim=self.cfg.model.out_dim, config=pretext_settings(self.cfg))
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # the last hook before the file is written: its content checksum (mos.torchfile),
+        # verified by every topmos load
+        stamp(checkpoint)
 
     def current_features(self, batch: dict[str, Any]) -> Tensor:
         """(sum N_b, d) encoder features of the batch's current points, sample 0's first."""

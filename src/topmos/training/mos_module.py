@@ -29,6 +29,7 @@ from topmos.config import FinetuneConfig
 from topmos.evaluation.metrics import MOSMetrics, MOSReport
 from topmos.models.mos_head import MOSNet
 from topmos.mos.evaluate import update_metrics
+from topmos.mos.torchfile import stamp
 
 
 class MOSModule(L.LightningModule):
@@ -45,6 +46,11 @@ class MOSModule(L.LightningModule):
         self.val_report: MOSReport | None = None
         self._train_counts = torch.zeros(3, dtype=torch.long)  # tp, fp, fn of the epoch
         self.train_iou_history: list[float] = []  # pooled train IoU of each epoch (this process)
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # the last hook before the file is written: its content checksum (mos.torchfile),
+        # verified by every topmos load
+        stamp(checkpoint)
 
     @property
     def threshold_logit(self) -> float:

@@ -12,7 +12,8 @@ import lightning as L
 import torch
 from lightning.pytorch.callbacks import RichProgressBar, TQDMProgressBar
 
-from topmos.config import TrainSettings
+from topmos.config import ConfigError, TrainSettings
+from topmos.mos.torchfile import CheckpointError, safe_load
 
 CKPT_DIR = "ckpt"
 LAST = "last.ckpt"
@@ -21,11 +22,13 @@ LAST = "last.ckpt"
 def resolve_accelerator(accelerator: str) -> str:
     """``auto`` -> ``gpu`` when CUDA is available, else ``cpu``; checks an explicit ``gpu``."""
     if accelerator not in ("auto", "cpu", "gpu", "cuda"):
-        raise ValueError(f"unknown accelerator {accelerator!r}; use cpu, gpu or auto")
+        raise ConfigError(
+            f"--accelerator: unknown accelerator {accelerator!r}; use cpu, gpu or auto"
+        )
     if accelerator == "auto":
         return "gpu" if torch.cuda.is_available() else "cpu"
     if accelerator in ("gpu", "cuda") and not torch.cuda.is_available():
-        raise RuntimeError("--accelerator gpu requested but torch sees no CUDA device")
+        raise ConfigError("--accelerator gpu requested but torch sees no CUDA device")
     return "gpu" if accelerator == "cuda" else accelerator
 
 
@@ -40,21 +43,76 @@ def last_checkpoint(run_dir: str | Path) -> Path | None:
     return p if p.is_file() else None
 
 
-def resume_checkpoint(run_dir: Path, resume: bool) -> Path | None:
-    """``run_dir/ckpt/last.ckpt`` to resume from, or None for a fresh run; a fresh run in a folder
-    that already holds checkpoints, or a resume without one, is an error."""
+def resume_checkpoint(run_dir: Path, resume: bool | str | Path | None = False) -> Path | None:
+    """The checkpoint a run continues from, or None for a fresh run.
+
+    resume: False/None (a fresh run: a folder that already holds checkpoints is refused), True
+    (``run_dir/ckpt/last.ckpt``) or the path of any checkpoint of the run (an epoch or best
+    checkpoint). The file is not opened here: :func:`check_resume` validates it.
+    """
+    run_dir = Path(run_dir)
+    ckpts = sorted((run_dir / CKPT_DIR).glob("*.ckpt")) if (run_dir / CKPT_DIR).is_dir() else []
+    if isinstance(resume, str | Path):
+        path = Path(resume)
+        if not path.is_file():
+            raise FileNotFoundError(
+                f"{path}: no such checkpoint to resume from"
+                + (f" (the run has {', '.join(p.name for p in ckpts)})" if ckpts else "")
+            )
+        return path
     existing = last_checkpoint(run_dir)
     if resume:
         if existing is None:
-            raise FileNotFoundError(
-                f"{run_dir}: nothing to resume (no {CKPT_DIR}/{LAST}); start without --resume"
+            others = [p for p in ckpts if p.name != LAST]
+            hint = (
+                f"; it has {', '.join(p.name for p in others)}: resume from one with "
+                f"--resume-from {others[-1]}"
+                if others
+                else "; start without --resume"
             )
+            raise FileNotFoundError(f"{run_dir}: nothing to resume (no {CKPT_DIR}/{LAST}){hint}")
         return existing
-    if existing is not None or any((run_dir / CKPT_DIR).glob("*.ckpt")):
+    if existing is not None or ckpts:
         raise FileExistsError(
             f"{run_dir}: already holds checkpoints; pass --resume to continue or choose another --out"
         )
     return None
+
+
+#: what a Lightning checkpoint of a run holds besides the weights (resuming needs all of it)
+TRAINING_STATE = ("state_dict", "loops", "optimizer_states", "lr_schedulers", "callbacks")
+
+
+def check_resume(path: Path, kind: str, method: str | None = None) -> dict[str, Any]:
+    """Validate a checkpoint before Lightning resumes from it; returns its stored run config.
+
+    The file is loaded safely (``weights_only=True``, content checksum verified,
+    :func:`topmos.mos.torchfile.safe_load`) and must be a full training checkpoint of a ``kind``
+    run (``pretrain``: the same ``method``; ``finetune``); CheckpointError naming the file else.
+    """
+    obj = safe_load(path, f"{kind} checkpoint")
+    if not isinstance(obj, dict):
+        raise CheckpointError(f"{path}: not a Lightning checkpoint ({type(obj).__name__})")
+    missing = [k for k in TRAINING_STATE if k not in obj]
+    if missing:
+        what = "an encoder export" if obj.get("format") == "topmos.encoder" else "weights only"
+        raise CheckpointError(
+            f"{path}: cannot resume from it: no training state ({', '.join(missing)} missing; "
+            f"{what}?); resume from a checkpoint the run wrote in its {CKPT_DIR}/ folder"
+        )
+    config = (obj.get("hyper_parameters") or {}).get("config")
+    if not isinstance(config, dict):
+        raise CheckpointError(f"{path}: not a topmos checkpoint (no hyper_parameters.config)")
+    theirs = "pretrain" if "method" in config else "finetune" if "fewshot" in config else None
+    if theirs != kind:
+        raise CheckpointError(
+            f"{path}: a {theirs or 'foreign'} checkpoint; cannot resume a {kind} run from it"
+        )
+    if method is not None and config.get("method") != method:
+        raise CheckpointError(
+            f"{path}: this run pre-trains {config.get('method')!r}, cannot resume it as {method!r}"
+        )
+    return config
 
 
 def prepare_run(train: TrainSettings, accelerator: str, devices: int) -> tuple[str, str]:

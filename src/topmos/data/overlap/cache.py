@@ -1,4 +1,10 @@
-"""Reading an overlap cache (for training) and verifying it (``topmos preprocess --verify``)."""
+"""Reading an overlap cache (for training) and verifying it (``topmos preprocess --verify``).
+
+Before training on a cache, :meth:`OverlapCache.check_coverage` refuses a cache that lacks some of
+the run's keyframes (unless partial use is allowed) and :meth:`OverlapCache.check_inputs`
+refuses entries whose input scans changed since they were computed (their fingerprint,
+:mod:`~topmos.data.overlap.fingerprint`).
+"""
 
 from __future__ import annotations
 
@@ -10,6 +16,7 @@ from typing import Any
 import numpy as np
 
 from topmos.config import PreprocessConfig, SampleWindow
+from topmos.data.overlap.fingerprint import InputFingerprints
 from topmos.data.overlap.format import (
     ENTRY_SUFFIX,
     CachedOverlap,
@@ -18,10 +25,15 @@ from topmos.data.overlap.format import (
     entry_key,
     entry_path,
     entry_settings,
+    read_header,
     read_params,
     write_manifest,
 )
-from topmos.io import atomic_write
+from topmos.data.scan import Sequence
+from topmos.io import Progress, ProgressArg, atomic_write
+
+#: how the rebuild command is shown in messages
+REBUILD = "`topmos preprocess DATA --out {root}` (with the options it was built with, see {root}/params.json)"
 
 
 class OverlapCache:
@@ -124,9 +136,106 @@ class OverlapCache:
             stats=stats,
         )
 
-    def verify(self, expected: Iterable[tuple[str, int]] | None = None) -> list[str]:
+    def rebuild_hint(self, data: str | Path | None = None) -> str:
+        """The command that completes or refreshes this cache (``data``: the dataset folder)."""
+        text = REBUILD.format(root=self.root)
+        return text.replace("DATA", str(data)) if data is not None else text
+
+    def fingerprint(self, sequence: str, index: int) -> str | None:
+        """The input fingerprint stored in an entry (None: an entry made before fingerprints)."""
+        header, _ = read_header(entry_path(self.root, sequence, int(index)))
+        fp = header.get("fingerprint")
+        return fp if isinstance(fp, str) else None
+
+    def coverage(
+        self, selected: Iterable[tuple[str, int]]
+    ) -> tuple[list[tuple[str, int]], list[tuple[str, int]]]:
+        """``(covered, missing)``: the ``(sequence, index)`` keyframes of ``selected`` that have an
+        entry file, and those that have none."""
+        have = set(self.keyframes())
+        covered, missing = [], []
+        for item in selected:
+            (covered if item in have else missing).append(item)
+        return covered, missing
+
+    def check_coverage(
+        self,
+        selected: list[tuple[str, int]],
+        allow_partial: bool = False,
+        data: str | Path | None = None,
+    ) -> list[tuple[str, int]]:
+        """The covered keyframes of ``selected``; CacheError (coverage printed) when some have no
+        entry, unless ``allow_partial``."""
+        covered, missing = self.coverage(selected)
+        if missing and not allow_partial:
+            shown = ", ".join(f"{n}/{k}" for n, k in missing[:6]) + (
+                " ..." if len(missing) > 6 else ""
+            )
+            raise CacheError(
+                f"{self.root}: covers {len(covered)} of {len(selected)} selected keyframes "
+                f"({100 * len(covered) / max(len(selected), 1):.1f} %); missing {len(missing)}: "
+                f"{shown}. Complete it with {self.rebuild_hint(data)}, or pass --allow-partial "
+                f"to train on the {len(covered)} covered keyframes"
+            )
+        return covered
+
+    def stale(
+        self,
+        sequences: list[Sequence],
+        keyframes: Iterable[tuple[str, int]] | None = None,
+        progress: ProgressArg = False,
+    ) -> list[tuple[str, int, str]]:
+        """``(sequence, index, reason)`` of the entries whose stored fingerprint is not the one
+        of the input scans in ``sequences`` now (or that have none); ``keyframes``: only these
+        (default: every entry present). Reads each scan of those windows once."""
+        by_name = {s.name: s for s in sequences}
+        wanted = list(keyframes) if keyframes is not None else self.keyframes()
+        todo: dict[str, list[int]] = {}
+        for name, k in wanted:
+            todo.setdefault(name, []).append(int(k))
+        out: list[tuple[str, int, str]] = []
+        window = self.window.for_targets()
+        with Progress("checking cache inputs", len(wanted), progress, transient=True) as bar:
+            for name, ks in todo.items():
+                seq = by_name.get(name)
+                if seq is None:
+                    continue  # not a sequence of this run
+                fps = InputFingerprints(seq, window)
+                for k in sorted(ks):
+                    stored = self.fingerprint(name, k)
+                    if stored is None:
+                        out.append((name, k, "made before input fingerprints"))
+                    elif stored != fps(k):
+                        out.append((name, k, "its input scans (points or poses) changed"))
+                    bar.advance()
+        return out
+
+    def check_inputs(
+        self,
+        sequences: list[Sequence],
+        keyframes: Iterable[tuple[str, int]] | None = None,
+        data: str | Path | None = None,
+        progress: ProgressArg = False,
+    ) -> None:
+        """CacheError naming the first stale entry (and how many) unless every entry of
+        ``keyframes`` was computed from the scans ``sequences`` hold now."""
+        bad = self.stale(sequences, keyframes, progress)
+        if bad:
+            name, k, why = bad[0]
+            more = f" (and {len(bad) - 1} more entries)" if len(bad) > 1 else ""
+            raise CacheError(
+                f"{entry_path(self.root, name, k)}: stale overlap entry of keyframe {name}/{k}: "
+                f"{why}{more}; recompute with {self.rebuild_hint(data)}"
+            )
+
+    def verify(
+        self,
+        expected: Iterable[tuple[str, int]] | None = None,
+        sequences: list[Sequence] | None = None,
+    ) -> list[str]:
         """Problems found (empty = fine): every entry decoded, checked and its values validated;
-        ``expected`` keyframes missing. Rewrites manifest.json from the entries."""
+        ``expected`` keyframes missing; with ``sequences``, entries whose input fingerprint is not
+        the one of those scans now. Rewrites manifest.json from the entries."""
         problems: list[str] = []
         manifest: dict[str, Any] = {}
         wmin = self.config.min_confidence
@@ -155,6 +264,13 @@ class OverlapCache:
                 problems.append(f"{path}: {', '.join(bad)}")
                 continue
             manifest[f"{name}/{k}"] = dict(e.stats, bytes=path.stat().st_size)
+        if sequences is not None:  # the intact entries: were they computed from these scans?
+            intact = [(n, k) for n, k in self.keyframes() if f"{n}/{k}" in manifest]
+            for name, k, why in self.stale(sequences, intact):
+                problems.append(
+                    f"{entry_path(self.root, name, k)}: stale entry of {name}/{k}: {why}"
+                )
+                manifest.pop(f"{name}/{k}", None)
         if expected is not None:
             have = set(self.keyframes())
             missing = [f"{n}/{k}" for n, k in expected if (n, k) not in have]

@@ -41,6 +41,7 @@ from typing import Any
 import numpy as np
 
 from topmos.config import PreprocessConfig
+from topmos.errors import UserError
 from topmos.geometry.occupancy import beam_points
 from topmos.geometry.overlap import LABEL_NAMES
 from topmos.io import atomic_write
@@ -50,7 +51,7 @@ MAGIC = b"TOPOVL\x00\x01"
 ENTRY_SUFFIX = ".top"
 
 
-class CacheError(ValueError):
+class CacheError(UserError):
     """An overlap cache is missing, corrupt, or was built with other settings (names the path)."""
 
 

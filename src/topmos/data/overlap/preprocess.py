@@ -9,22 +9,27 @@ samples and :func:`preprocess` stores one entry file per keyframe
 Opening a cache folder with other settings is an error unless ``overwrite`` is given (then stale
 entries are recomputed, never reused). Robustness: entries are written atomically
 (:func:`topmos.io.atomic_write`); a rerun skips every valid entry (header parses, key matches,
-size and CRC are right) and recomputes missing, stale, truncated or corrupt ones;
+size and CRC are right, and the fingerprint of its input scans is the one of the data now,
+:mod:`~topmos.data.overlap.fingerprint`) and recomputes missing, stale, truncated or corrupt ones
+and those whose inputs changed (counted in :attr:`PreprocessReport.changed`);
 ``num_shards``/``shard`` split the keyframes between independent processes (SLURM arrays,
-torchrun ranks); ``workers`` runs a process pool inside one shard.
+torchrun ranks); ``workers`` runs a process pool inside one shard, whose workers die with the
+process that started them (:mod:`~topmos.data.overlap.workers`).
 """
 
 from __future__ import annotations
 
 import json
+import os
 import time
-from collections.abc import Iterable
+from collections.abc import Callable, Iterable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from topmos.config import PreprocessConfig
 from topmos.data.overlap.compute import compute_entry
+from topmos.data.overlap.fingerprint import InputFingerprints
 from topmos.data.overlap.format import (
     CacheError,
     cache_params,
@@ -37,10 +42,11 @@ from topmos.data.overlap.format import (
     read_params,
     write_manifest,
 )
+from topmos.data.overlap.workers import die_with_parent
 from topmos.data.sample import SampleBuilder
 from topmos.data.scan import Sequence
 from topmos.geometry.overlap import LABEL_NAMES
-from topmos.io import Progress, ProgressArg, atomic_write, remove_stale_temps
+from topmos.io import Progress, ProgressArg, atomic_write, check_output_dir, remove_stale_temps
 
 CHUNK_KEYFRAMES = 4  # consecutive keyframes per task: the builder reuses loaded scans
 
@@ -62,29 +68,62 @@ def _init_worker(job: _Job) -> None:
     _JOB = job
 
 
-def _run_chunk(seq_pos: int, indices: list[int]) -> list[tuple[str, int, dict[str, Any]]]:
-    """Compute and write the entries of consecutive keyframes of one sequence."""
+def _init_pool_worker(job: _Job, parent: int) -> None:
+    die_with_parent(parent)  # no orphan keeps running after a kill -9 of the parent
+    _init_worker(job)
+
+
+#: what happened to a keyframe: its entry was valid, missing, unreadable / of other settings
+#: (repaired), or valid but computed from inputs that have changed since (changed)
+STATUSES = ("valid", "computed", "repaired", "changed")
+
+
+def _status(path: Path, key: str, fingerprint: Callable[[], str]) -> str:
+    """What to do with the entry file ``path`` of an entry with this key (see :data:`STATUSES`);
+    the fingerprint is only computed for an entry that is otherwise valid."""
+    if not path.exists():
+        return "computed"
+    if not entry_is_valid(path, key):
+        return "repaired"
+    header, _ = read_header(path)
+    return "valid" if header.get("fingerprint") == fingerprint() else "changed"
+
+
+def _run_chunk(seq_pos: int, indices: list[int]) -> list[tuple[str, int, str, dict[str, Any]]]:
+    """Check, and compute and write where needed, the entries of consecutive keyframes of one
+    sequence: ``(sequence, index, status, stats)`` each."""
     job = _JOB
     assert job is not None
     config = job.config
     seq = job.sequences[seq_pos]
-    builder = SampleBuilder.from_window(seq, config.window.for_targets())
+    window = config.window.for_targets()
+    builder = SampleBuilder.from_window(seq, window)
+    fingerprints = InputFingerprints(seq, window, load=builder.full_scan)
+    key = job.keys[seq_pos]
     done = []
     for k in indices:
+        path = entry_path(job.out, seq.name, k)
+        status = _status(path, key, lambda k=k: fingerprints(k))
+        if status == "valid":
+            header, _ = read_header(path)
+            done.append(
+                (seq.name, int(k), status, dict(header["stats"], bytes=path.stat().st_size))
+            )
+            continue
         sample = builder[k]
         arrays, stats = compute_entry(sample, job.thetas[seq_pos], config)
         header = {
-            "key": job.keys[seq_pos],
+            "key": key,
             "sequence": seq.name,
             "index": int(k),
             "settings": entry_settings(config, job.thetas[seq_pos]),
+            "fingerprint": fingerprints(k),
             "stats": stats,
         }
         data = encode_entry(header, arrays)
-        path = entry_path(job.out, seq.name, k)
         remove_stale_temps(path)  # left by a killed run
         atomic_write(path, data, fsync=True)
-        done.append((seq.name, int(k), dict(stats, bytes=len(data))))
+        done.append((seq.name, int(k), status, dict(stats, bytes=len(data))))
     return done
 
 
@@ -93,9 +132,10 @@ class PreprocessReport:
     """What one :func:`preprocess` call did (this shard only)."""
 
     keyframes: int = 0  # in this shard
-    computed: int = 0
-    skipped: int = 0  # valid entries already present
-    repaired: int = 0  # present but stale / truncated / corrupt, recomputed
+    computed: int = 0  # every entry written (missing + repaired + changed)
+    skipped: int = 0  # valid entries already present (settings and input fingerprint match)
+    repaired: int = 0  # present but of other settings / truncated / corrupt, recomputed
+    changed: int = 0  # present and intact but its input scans changed, recomputed
     bytes: int = 0  # entry bytes of this shard's keyframes
     before: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LABEL_NAMES, 0))
     after: dict[str, int] = field(default_factory=lambda: dict.fromkeys(LABEL_NAMES, 0))
@@ -169,7 +209,7 @@ def preprocess(
     """
     t0 = time.perf_counter()
     config = config or PreprocessConfig()
-    out = Path(out)
+    out = check_output_dir(out, "cache folder")
     if num_shards < 1 or not 0 <= shard < num_shards:
         raise ValueError(f"shard {shard} of {num_shards}: need num_shards >= 1, 0 <= shard < K")
     if workers < 1:
@@ -192,34 +232,23 @@ def preprocess(
 
     report = PreprocessReport(keyframes=sum(len(ks) for _, ks in mine))
     manifest: dict[str, dict[str, Any]] = {}
-    todo: list[tuple[int, list[int]]] = []
-    for pos, ks in mine:
-        need = []
-        for k in ks:
-            path = entry_path(out, names[pos], k)
-            if entry_is_valid(path, keys[pos]):
-                header, _ = read_header(path)
-                stats = dict(header["stats"], bytes=path.stat().st_size)
-                manifest[f"{names[pos]}/{k}"] = stats
-                report.skipped += 1
-                report.add(stats)
-            else:
-                report.repaired += int(path.exists())
-                need.append(k)
-        if need:
-            todo.append((pos, need))
-
+    # every chunk goes to the workers: checking an entry means fingerprinting its input scans,
+    # which reads them (in parallel, and only once when the entry must be recomputed)
     job = _Job(out, config, list(sequences), keys, thetas)
-    total = sum(len(ks) for _, ks in todo)
     with (
-        _Executor(job, todo, workers) as executor,
-        Progress("preprocess", total, progress) as bar,
+        _Executor(job, mine, workers) as executor,
+        Progress("preprocess", report.keyframes, progress) as bar,
     ):
         for results in executor:
-            for name, k, stats in results:
+            for name, k, status, stats in results:
                 manifest[f"{name}/{k}"] = stats
-                report.computed += 1
                 report.add(stats)
+                if status == "valid":
+                    report.skipped += 1
+                else:
+                    report.computed += 1
+                    report.repaired += status == "repaired"
+                    report.changed += status == "changed"
             bar.advance(len(results))
 
     shard_file = out / "manifest" / f"shard-{shard}-of-{num_shards}.json"
@@ -248,8 +277,8 @@ class _Executor:
             self.pool = ProcessPoolExecutor(
                 max_workers=self.workers,
                 mp_context=ctx,
-                initializer=_init_worker,
-                initargs=(self.job,),
+                initializer=_init_pool_worker,
+                initargs=(self.job, os.getpid()),
             )
             self.futures = [self.pool.submit(_run_chunk, pos, ks) for pos, ks in self.todo]
         return self

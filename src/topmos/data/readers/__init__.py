@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from topmos.data.scan import Sequence
+from topmos.errors import UserError
 
 
-class DatasetError(ValueError):
+class DatasetError(UserError):
     """A dataset file or folder is missing or malformed; the message names the path."""
 
 
