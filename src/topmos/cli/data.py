@@ -90,6 +90,10 @@ def labels_nuscenes(
         shutter_window=SHUTTER_WINDOW if shutter else None,
     )
     out = console()
+    out.print(
+        f"{stats['computed']} keyframes computed, {stats['changed']} recomputed because their "
+        f"inputs changed, {stats['reused']} reused from the cache"
+    )
     pts = stats["points"]
     total = max(sum(pts.values()), 1)
     t = Table(title=f"nuScenes MOS labels ({version}, {stats['keyframes']} keyframes)")

@@ -53,24 +53,76 @@ Overrides = Iterable[str | tuple[str, Any]] | Mapping[str, Any] | None
 C = TypeVar("C", bound=BaseModel)
 
 
+def validation_message(exc: ValidationError) -> str:
+    """One line from a pydantic error: ``a.b: message (got value); c: ...``."""
+    parts = []
+    for e in exc.errors():
+        loc = ".".join(str(p) for p in e.get("loc", ())) or "value"
+        msg = str(e.get("msg", "")).removeprefix("Value error, ")
+        got = e.get("input")
+        shown = "" if isinstance(got, dict) else f" (got {got!r})"[:80]
+        parts.append(f"{loc}: {msg}{shown}")
+    return "; ".join(parts)
+
+
 def validate(cls: type[C], data: dict[str, Any], path: str | Path | None = None) -> C:
-    """``cls.model_validate(data)``; a ConfigError naming the file (if any) and the key instead."""
+    """``cls.model_validate(data)``; a one-line ConfigError naming the file (if any) and each
+    wrong key instead."""
     try:
         return cls.model_validate(data)
     except ValidationError as exc:
         where = f"{path}: " if path is not None else ""
-        raise ConfigError(f"{where}invalid config:\n{exc}") from exc
+        raise ConfigError(f"{where}invalid config: {validation_message(exc)}") from exc
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """``yaml.SafeLoader`` that refuses a key given twice in one mapping (PyYAML keeps the last
+    silently, so a typo'd second ``lr:`` would win unseen)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: set[Any] = set()
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)  # type: ignore[arg-type]
+            try:
+                dup = key in seen
+            except TypeError:  # an unhashable key: PyYAML reports it below
+                continue
+            if dup:
+                raise yaml.constructor.ConstructorError(
+                    None,
+                    None,
+                    f"duplicate key {key!r} (line {key_node.start_mark.line + 1})",
+                    key_node.start_mark,
+                )
+            seen.add(key)
+        return super().construct_mapping(node, deep)
+
+
+def load_yaml(text: str, where: str | Path) -> Any:
+    """The YAML ``text`` (from ``where``, for messages) with duplicate keys refused; one-line
+    ConfigError naming ``where`` and the line on any error."""
+    try:
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        line = f":{mark.line + 1}" if mark is not None else ""
+        problem = getattr(exc, "problem", None) or str(exc)
+        raise ConfigError(
+            f"{where}{line}: not valid YAML: {' '.join(str(problem).split())}"
+        ) from None
 
 
 def read_yaml_mapping(path: str | Path) -> dict[str, Any]:
-    """The mapping in YAML file ``path`` ({} for an empty file); errors name the file."""
+    """The mapping in YAML file ``path`` ({} for an empty file); errors name the file (and the
+    line); a key given twice in a mapping is an error."""
     path = Path(path)
     if not path.is_file():
         raise ConfigError(f"{path}: config file not found")
     try:
-        loaded = yaml.safe_load(path.read_text())
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: not valid YAML: {exc}") from exc
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ConfigError(f"{path}: unreadable ({exc})") from None
+    loaded = load_yaml(text, path)
     if loaded is not None and not isinstance(loaded, dict):
         raise ConfigError(f"{path}: top level must be a mapping, got {type(loaded).__name__}")
     return loaded or {}
@@ -90,9 +142,11 @@ def parse_override(item: str) -> tuple[str, Any]:
         raise ConfigError(f"override {item!r}: expected KEY=VALUE, e.g. train.epochs=3")
     key, raw = item.split("=", 1)
     try:
-        return key.strip(), yaml.safe_load(raw)
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"override {item!r}: value is not valid YAML: {exc}") from exc
+        return key.strip(), load_yaml(raw, f"override {item!r}")
+    except ConfigError as exc:
+        raise ConfigError(
+            str(exc).replace(": not valid YAML", ": value is not valid YAML")
+        ) from None
 
 
 def apply_override(data: dict[str, Any], item: str | tuple[str, Any]) -> None:

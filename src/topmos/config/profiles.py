@@ -12,14 +12,13 @@ from importlib import resources
 from pathlib import Path
 from typing import Any, Literal
 
-import yaml
-
 from topmos.config.base import (
     Config,
     ConfigError,
     Overrides,
     apply_overrides,
     deep_merge,
+    load_yaml,
     parse_override,
     read_yaml_mapping,
     validate,
@@ -60,7 +59,7 @@ def profile_mapping(kind: str, profile: str) -> dict[str, Any]:
     if profile not in names:
         raise ConfigError(f"unknown profile {profile!r} for {kind}; available: {', '.join(names)}")
     text = (_folder() / f"{kind}-{profile}.yaml").read_text()
-    return yaml.safe_load(text) or {}
+    return load_yaml(text, f"profile {kind}-{profile}.yaml") or {}
 
 
 def method_names(profile: str = "paper") -> list[str]:

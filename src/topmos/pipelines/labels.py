@@ -14,6 +14,7 @@ from topmos.data.readers.nuscenes_labels import (
     SHUTTER_WINDOW,
     load_scene_labels,
     save_scene_labels,
+    write_label_manifest,
 )
 from topmos.io import Progress, atomic_write
 
@@ -29,10 +30,12 @@ def build_label_cache(
 ) -> dict[str, Any]:
     """Compute and cache the MOS labels of every keyframe of every scene; returns statistics.
 
-    Scenes already cached with the current rule and settings are skipped (resumable) unless
-    ``force``. ``box_margin=0, shutter_window=None`` gives the bare rule (tight boxes only).
-    Statistics: points per MOS state, ego points, annotations per (group, state), per scene.
-    Also written to ``<cache_dir>/stats.json``.
+    Keyframes already cached with the current rule and settings and the same input fingerprint
+    (:func:`~topmos.data.readers.nuscenes_labels.label_fingerprint`) are reused (resumable);
+    the others are computed (``computed``: new, ``changed``: their inputs changed) unless
+    ``force`` recomputes all. ``box_margin=0, shutter_window=None`` gives the bare rule (tight
+    boxes only). Statistics: points per MOS state, ego points, annotations per (group, state),
+    per scene, and the counts; also written to ``<cache_dir>/stats.json``.
     """
     ds = NuScenesDataset(
         dataroot,
@@ -52,13 +55,25 @@ def build_label_cache(
         "scenes": {},
     }
     names = ds.sequence_names()
+    write_label_manifest(out_dir, ds.label_rule, names)
+    counts = {"computed": 0, "changed": 0, "reused": 0}
     with Progress("nuScenes MOS labels", len(names), progress, transient=True) as bar:
         for name in names:
             seq = ds.sequence(name)
             path = out_dir / f"{name}.npz"
-            labels = None if force else load_scene_labels(path, ds.label_rule)
-            if labels is None or set(labels) != set(seq.sd_tokens):
-                labels = {tok: seq.compute_labels(i) for i, tok in enumerate(seq.sd_tokens)}
+            cached = {} if force else (load_scene_labels(path, ds.label_rule) or {})
+            labels = {}
+            dirty = set(cached) != set(seq.sd_tokens)
+            for i, tok in enumerate(seq.sd_tokens):
+                old = cached.get(tok)
+                if old is not None and old.fingerprint == seq.label_fingerprint(i):
+                    labels[tok] = old
+                    counts["reused"] += 1
+                    continue
+                labels[tok] = seq.compute_labels(i)
+                counts["changed" if old is not None else "computed"] += 1
+                dirty = True
+            if dirty:
                 save_scene_labels(path, labels, ds.label_rule)
             sc = {"keyframes": len(labels), "moving": 0, "static": 0, "unknown": 0, "ego": 0}
             for lab in labels.values():
@@ -76,5 +91,6 @@ def build_label_cache(
             stats["ego_points"] += sc["ego"]
             stats["scenes"][name] = sc
             bar.advance()
+    stats.update(counts)
     atomic_write(out_dir / "stats.json", json.dumps(stats, indent=1))
     return stats

@@ -7,7 +7,10 @@ A new method is one module (a :class:`~topmos.pretext.base.PretextTask` subclass
 
 from __future__ import annotations
 
+from pydantic import ValidationError
+
 from topmos.config import ConfigError, PretrainConfig
+from topmos.config.base import validation_message
 from topmos.pretext.also import AlsoTask
 from topmos.pretext.base import PretextConfig, PretextTask
 from topmos.pretext.occ4d import Occ4DTask
@@ -38,5 +41,7 @@ def pretext_settings(config: PretrainConfig) -> PretextConfig:
     cls = get_pretext(config.method).config_class
     try:
         return cls.model_validate(config.pretext)
-    except ValueError as exc:
-        raise ConfigError(f"invalid 'pretext' settings for {config.method!r}:\n{exc}") from exc
+    except ValidationError as exc:
+        raise ConfigError(
+            f"invalid 'pretext' settings for {config.method!r}: {validation_message(exc)}"
+        ) from exc

@@ -20,18 +20,34 @@ from pathlib import Path
 import numpy as np
 
 from topmos.data.readers import Dataset, DatasetError, check_not_empty, finite_mask
-from topmos.data.readers.kitti import parse_kitti_poses, read_kitti_bin
+from topmos.data.readers.kitti import (
+    check_scan_file,
+    parse_kitti_poses,
+    parse_times,
+    read_kitti_bin,
+)
 from topmos.data.scan import Scan, Sequence
+from topmos.errors import one_line
 
 SCAN_SUFFIXES = (".bin", ".pcd", ".ply", ".npy")
 _INTENSITY_NAMES = ("intensity", "remission", "reflectance", "i")
 
 
+def _natural(p: Path) -> list[int | str]:
+    return [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
+
+
 def _scan_files(folder: Path) -> list[Path]:
     files = [p for p in folder.iterdir() if p.is_file() and p.suffix.lower() in SCAN_SUFFIXES]
-    # natural sort: scan_2 before scan_10
+    return sorted(files, key=_natural)  # natural sort: scan_2 before scan_10
+
+
+def _scan_like_folders(folder: Path) -> list[Path]:
+    """Sub-folders of ``folder`` named like scan files (``000001.bin/``): refused, they would be
+    silently skipped (a scan missing from the sequence)."""
     return sorted(
-        files, key=lambda p: [int(t) if t.isdigit() else t for t in re.split(r"(\d+)", p.name)]
+        (p for p in folder.iterdir() if p.is_dir() and p.suffix.lower() in SCAN_SUFFIXES),
+        key=_natural,
     )
 
 
@@ -46,6 +62,45 @@ def find_scan_folders(root: Path) -> list[Path]:
 
 
 # --- point file parsers ---------------------------------------------------------------------------
+# Each parser checks the header against the payload it describes: a count that disagrees with the
+# data, an unknown type or size, a missing name is a DatasetError naming the file; never a
+# silently shorter scan or a KeyError / IndexError.
+
+#: PCD TYPE letter -> numpy kind, and the SIZE values each allows
+_PCD_TYPES = {"F": ("f", (4, 8)), "I": ("i", (1, 2, 4, 8)), "U": ("u", (1, 2, 4, 8))}
+
+
+def _pcd_ints(path: Path, header: dict[str, list[str]], key: str) -> list[int]:
+    try:
+        vals = [int(v) for v in header[key]]
+    except ValueError:
+        raise DatasetError(
+            f"{path}: PCD {key} must be integers, got {' '.join(header[key])}"
+        ) from None
+    if not vals or any(v < 0 for v in vals):
+        raise DatasetError(f"{path}: PCD {key} must be non-negative integers, got {header[key]}")
+    return vals
+
+
+def _pcd_count(path: Path, header: dict[str, list[str]]) -> int:
+    """The number of points: POINTS and WIDTH * HEIGHT, which must agree when both are given."""
+    wh = None
+    if "WIDTH" in header:
+        width = _pcd_ints(path, header, "WIDTH")[0]
+        height = _pcd_ints(path, header, "HEIGHT")[0] if "HEIGHT" in header else 1
+        wh = width * height
+    if "POINTS" in header:
+        n = _pcd_ints(path, header, "POINTS")[0]
+        if wh is not None and wh != n:
+            raise DatasetError(
+                f"{path}: PCD header disagrees with itself: POINTS {n} but WIDTH * HEIGHT = {wh}"
+            )
+        return n
+    if wh is None:
+        raise DatasetError(f"{path}: PCD header has neither POINTS nor WIDTH")
+    return wh
+
+
 def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) float32 points and (N,) float32 intensity (zeros if absent) of a ``.pcd`` file."""
     path = Path(path)
@@ -55,7 +110,7 @@ def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray]:
     while True:
         end = raw.find(b"\n", pos)
         if end < 0:
-            raise DatasetError(f"{path}: PCD header has no DATA line")
+            raise DatasetError(f"{path}: PCD header has no DATA line (not a PCD file or truncated)")
         line = raw[pos:end].decode("ascii", errors="replace").strip()
         pos = end + 1
         if not line or line.startswith("#"):
@@ -64,41 +119,65 @@ def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray]:
         header[key.upper()] = vals
         if key.upper() == "DATA":
             break
-    try:
-        fields = header["FIELDS"]
-        sizes = [int(v) for v in header["SIZE"]]
-        types = header["TYPE"]
-        counts = [int(v) for v in header.get("COUNT", ["1"] * len(fields))]
-        n = (
-            int(header["POINTS"][0])
-            if "POINTS" in header
-            else int(header["WIDTH"][0]) * int(header.get("HEIGHT", ["1"])[0])
-        )
-    except (KeyError, ValueError, IndexError) as exc:
-        raise DatasetError(f"{path}: malformed PCD header ({exc})") from exc
+    for key in ("FIELDS", "SIZE", "TYPE"):
+        if not header.get(key):
+            raise DatasetError(f"{path}: PCD header has no {key} line")
+    fields = header["FIELDS"]
+    sizes = _pcd_ints(path, header, "SIZE")
+    types = [t.upper() for t in header["TYPE"]]
+    counts = _pcd_ints(path, header, "COUNT") if "COUNT" in header else [1] * len(fields)
+    lengths = {"FIELDS": len(fields), "SIZE": len(sizes), "TYPE": len(types), "COUNT": len(counts)}
+    if len(set(lengths.values())) != 1:
+        shown = ", ".join(f"{k} {v}" for k, v in lengths.items())
+        raise DatasetError(f"{path}: PCD header lines have different lengths ({shown} entries)")
+    if len(set(fields)) != len(fields):
+        raise DatasetError(f"{path}: PCD FIELDS repeats a name ({' '.join(fields)})")
+    for name, size, t, c in zip(fields, sizes, types, counts, strict=True):
+        if t not in _PCD_TYPES:
+            raise DatasetError(f"{path}: PCD field {name!r} has unknown TYPE {t!r} (F, I or U)")
+        if size not in _PCD_TYPES[t][1]:
+            raise DatasetError(
+                f"{path}: PCD field {name!r}: SIZE {size} is not valid for TYPE {t} "
+                f"({', '.join(map(str, _PCD_TYPES[t][1]))})"
+            )
+        if c < 1:
+            raise DatasetError(f"{path}: PCD field {name!r} has COUNT {c}")
+    n = _pcd_count(path, header)
     if "x" not in fields or "y" not in fields or "z" not in fields:
         raise DatasetError(f"{path}: PCD has no x, y, z fields (fields: {' '.join(fields)})")
-    kind = {"F": "f", "I": "i", "U": "u"}
     dtype = np.dtype(
         [
-            (f"{name}_{j}" if c > 1 else name, f"<{kind[t.upper()]}{s}")
+            (f"{name}_{j}" if c > 1 else name, f"<{_PCD_TYPES[t][0]}{s}")
             for name, s, t, c in zip(fields, sizes, types, counts, strict=True)
             for j in range(c)
         ]
     )
-    mode = header["DATA"][0].lower()
+    mode = header["DATA"][0].lower() if header["DATA"] else ""
     if mode == "ascii":
-        text = raw[pos:].decode("ascii", errors="replace").split()
+        rows = [r for r in raw[pos:].decode("ascii", errors="replace").splitlines() if r.strip()]
         width = sum(counts)
-        if len(text) < n * width:
-            raise DatasetError(f"{path}: ASCII PCD holds {len(text) // width} of {n} points")
-        table = np.asarray(text[: n * width], dtype=np.float64).reshape(n, width)
+        if len(rows) != n:
+            raise DatasetError(
+                f"{path}: ASCII PCD holds {len(rows)} point lines but its header says {n} "
+                "(POINTS / WIDTH * HEIGHT)"
+            )
+        tokens = " ".join(rows).split()
+        if len(tokens) != n * width:
+            raise DatasetError(
+                f"{path}: ASCII PCD has {len(tokens)} values for {n} points of {width} values"
+            )
+        try:
+            table = np.asarray(tokens, dtype=np.float64).reshape(n, width)
+        except ValueError:
+            raise DatasetError(f"{path}: ASCII PCD holds a value that is not a number") from None
         cols = {name: table[:, k] for k, name in enumerate(dtype.names)}
     elif mode == "binary":
-        need = n * dtype.itemsize
-        if len(raw) - pos < need:
+        need, have = n * dtype.itemsize, len(raw) - pos
+        if have != need:
+            what = "truncated" if have < need else "longer than its header says"
             raise DatasetError(
-                f"{path}: binary PCD truncated: {len(raw) - pos} data bytes, expected {need}"
+                f"{path}: binary PCD {what}: {have} data bytes, POINTS {n} x {dtype.itemsize} "
+                f"bytes = {need}"
             )
         arr = np.frombuffer(raw, dtype=dtype, count=n, offset=pos)
         cols = {name: arr[name].astype(np.float64) for name in dtype.names}
@@ -120,34 +199,59 @@ _PLY_TYPES = {
 }  # fmt: skip
 
 
+def _ply_header(
+    path: Path, raw: bytes
+) -> tuple[str, list[tuple[str, int, list[tuple[str, str]]]], int]:
+    """(format, elements [(name, count, [(property, type or 'list')])], payload offset)."""
+    if not raw.startswith(b"ply\n") and not raw.startswith(b"ply\r\n"):
+        raise DatasetError(f"{path}: not a PLY file (no 'ply' magic line)")
+    fmt = None
+    elements: list[tuple[str, int, list[tuple[str, str]]]] = []
+    pos = 0
+    lineno = 0
+    while True:
+        end = raw.find(b"\n", pos)
+        if end < 0:
+            raise DatasetError(f"{path}: PLY header has no end_header line")
+        line = raw[pos:end].decode("ascii", errors="replace").strip()
+        pos, lineno = end + 1, lineno + 1
+        tok = line.split()
+        where = f"{path}: PLY header line {lineno}"
+        if lineno == 1 or not tok or tok[0] in ("comment", "obj_info"):
+            continue
+        if tok[0] == "end_header":
+            break
+        if tok[0] == "format":
+            if len(tok) != 3:
+                raise DatasetError(f"{where}: expected 'format <type> <version>'")
+            fmt = tok[1]
+        elif tok[0] == "element":
+            if len(tok) != 3 or not tok[2].isdigit():
+                raise DatasetError(f"{where}: expected 'element <name> <count>', got {line!r}")
+            elements.append((tok[1], int(tok[2]), []))
+        elif tok[0] == "property":
+            if not elements:
+                raise DatasetError(f"{where}: property before any element")
+            if len(tok) >= 2 and tok[1] == "list":
+                if len(tok) != 5:
+                    raise DatasetError(f"{where}: expected 'property list <type> <type> <name>'")
+                elements[-1][2].append((tok[4], "list"))
+                continue
+            if len(tok) != 3:
+                raise DatasetError(f"{where}: expected 'property <type> <name>', got {line!r}")
+            if tok[1] not in _PLY_TYPES:
+                raise DatasetError(f"{where}: unknown PLY property type {tok[1]!r}")
+            elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
+        else:
+            raise DatasetError(f"{where}: unknown header keyword {tok[0]!r}")
+    return fmt or "", elements, pos
+
+
 def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """(N, 3) float32 points and (N,) float32 intensity of a ``.ply`` (vertex element)."""
     path = Path(path)
     raw = path.read_bytes()
-    if not raw.startswith(b"ply"):
-        raise DatasetError(f"{path}: not a PLY file (no 'ply' magic)")
-    end = raw.find(b"end_header")
-    if end < 0:
-        raise DatasetError(f"{path}: PLY header has no end_header")
-    body = raw.index(b"\n", end) + 1
-    lines = raw[:end].decode("ascii", errors="replace").splitlines()
-    fmt = None
-    elements: list[tuple[str, int, list[tuple[str, str]]]] = []
-    for line in lines:
-        tok = line.split()
-        if not tok:
-            continue
-        if tok[0] == "format":
-            fmt = tok[1]
-        elif tok[0] == "element":
-            elements.append((tok[1], int(tok[2]), []))
-        elif tok[0] == "property" and elements:
-            if tok[1] == "list":
-                elements[-1][2].append((tok[-1], "list"))
-            else:
-                if tok[1] not in _PLY_TYPES:
-                    raise DatasetError(f"{path}: unknown PLY property type {tok[1]!r}")
-                elements[-1][2].append((tok[2], _PLY_TYPES[tok[1]]))
+    fmt, elements, body = _ply_header(path, raw)
     if fmt not in ("ascii", "binary_little_endian"):
         raise DatasetError(
             f"{path}: PLY format {fmt!r} not supported (ascii or binary_little_endian)"
@@ -158,21 +262,32 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
     if any(t == "list" for _, t in props):
         raise DatasetError(f"{path}: list properties in the PLY vertex element are not supported")
     names = [p for p, _ in props]
+    if len(set(names)) != len(names):
+        raise DatasetError(f"{path}: PLY vertex repeats a property name ({' '.join(names)})")
     if not {"x", "y", "z"} <= set(names):
         raise DatasetError(f"{path}: PLY vertex has no x, y, z (properties: {' '.join(names)})")
+    only_vertices = len(elements) == 1
     if fmt == "ascii":
-        rows = raw[body:].decode("ascii", errors="replace").splitlines()
-        rows = [r for r in rows if r.strip()][:n]
-        if len(rows) < n:
-            raise DatasetError(f"{path}: ASCII PLY holds {len(rows)} of {n} vertices")
-        table = np.asarray(" ".join(rows).split(), dtype=np.float64).reshape(n, len(props))
+        rows = [r for r in raw[body:].decode("ascii", errors="replace").splitlines() if r.strip()]
+        if len(rows) < n or (only_vertices and len(rows) != n):
+            raise DatasetError(f"{path}: ASCII PLY holds {len(rows)} lines for {n} vertices")
+        rows = rows[:n]
+        try:
+            table = np.asarray(" ".join(rows).split(), dtype=np.float64)
+        except ValueError:
+            raise DatasetError(f"{path}: ASCII PLY holds a value that is not a number") from None
+        if table.size != n * len(props) or any(len(r.split()) != len(props) for r in rows):
+            raise DatasetError(f"{path}: ASCII PLY vertex lines must hold {len(props)} values each")
+        table = table.reshape(n, len(props))
         cols = {name: table[:, k] for k, name in enumerate(names)}
     else:
         dtype = np.dtype([(p, "<" + t) for p, t in props])
-        if len(raw) - body < n * dtype.itemsize:
+        need, have = n * dtype.itemsize, len(raw) - body
+        if have < need or (only_vertices and have != need):
+            what = "truncated" if have < need else "longer than its header says"
             raise DatasetError(
-                f"{path}: binary PLY truncated: {len(raw) - body} bytes for {n} vertices "
-                f"of {dtype.itemsize} bytes"
+                f"{path}: binary PLY {what}: {have} bytes for {n} vertices of {dtype.itemsize} "
+                "bytes"
             )
         arr = np.frombuffer(raw, dtype=dtype, count=n, offset=body)
         cols = {name: arr[name].astype(np.float64) for name in names}
@@ -182,10 +297,49 @@ def read_ply(path: Path) -> tuple[np.ndarray, np.ndarray]:
 
 
 def read_npy(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """(N, 3) float32 points and (N,) intensity of an ``.npy`` holding (N, 3) or (N, 4)."""
-    arr = np.load(path, allow_pickle=False)
-    if arr.ndim != 2 or arr.shape[1] not in (3, 4):
-        raise DatasetError(f"{path}: .npy scans must be (N, 3) or (N, 4), got {arr.shape}")
+    """(N, 3) float32 points and (N,) intensity of an ``.npy`` holding a numeric (N, 3) or (N, 4)
+    array. Loaded with ``allow_pickle=False``; the header is checked against the file size
+    first, so a corrupt header never allocates what the file does not hold."""
+    path = Path(path)
+    fmt = np.lib.format
+    try:
+        with open(path, "rb") as f:
+            try:
+                version = fmt.read_magic(f)
+            except ValueError:
+                raise DatasetError(
+                    f"{path}: not a NumPy .npy file (no \\x93NUMPY header); save scans with "
+                    "numpy.save"
+                ) from None
+            read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
+            try:
+                shape, fortran, dtype = read(f)
+            except (ValueError, SyntaxError, TypeError) as exc:
+                raise DatasetError(f"{path}: corrupt .npy header ({one_line(exc)[:120]})") from None
+            start = f.tell()
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    if dtype.hasobject:
+        raise DatasetError(
+            f"{path}: .npy holds Python objects (dtype {dtype}), not numbers; scans must be a "
+            "float array (N, 3) or (N, 4)"
+        )
+    if dtype.names is not None or dtype.kind not in "fiu":
+        raise DatasetError(
+            f"{path}: .npy dtype {dtype} is not a plain number type; scans must be a float "
+            "array (N, 3) or (N, 4)"
+        )
+    if len(shape) != 2 or shape[1] not in (3, 4):
+        raise DatasetError(f"{path}: .npy scans must be (N, 3) or (N, 4), got {shape}")
+    need = int(np.prod(shape)) * dtype.itemsize
+    have = path.stat().st_size - start
+    if have != need:
+        what = "truncated" if have < need else "longer than its header says"
+        raise DatasetError(f"{path}: .npy {what}: {have} data bytes for shape {shape} ({need})")
+    try:
+        arr = np.load(path, allow_pickle=False)
+    except (ValueError, OSError, EOFError) as exc:
+        raise DatasetError(f"{path}: unreadable .npy ({one_line(exc)[:120]})") from None
     inten = arr[:, 3] if arr.shape[1] == 4 else np.zeros(len(arr))
     return arr[:, :3].astype(np.float32), inten.astype(np.float32)
 
@@ -193,6 +347,7 @@ def read_npy(path: Path) -> tuple[np.ndarray, np.ndarray]:
 def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
     """Points (N, 3) float32 and intensity (N,) of any supported scan file (finite rows only)."""
     path = Path(path)
+    check_scan_file(path)
     suffix = path.suffix.lower()
     if suffix == ".bin":
         cloud = read_kitti_bin(path)
@@ -240,8 +395,14 @@ class CustomSequence(Sequence):
         self.files = _scan_files(self.folder)
         if not self.files:
             raise DatasetError(f"{self.folder}: no scan files ({', '.join(SCAN_SUFFIXES)})")
+        odd = _scan_like_folders(self.folder)
+        if odd:
+            raise DatasetError(
+                f"{odd[0]}: a folder named like a scan file (it would be skipped: a scan missing "
+                "from the sequence); rename or move it"
+            )
         poses_file = Path(poses_file) if poses_file is not None else self.folder / "poses.txt"
-        if not poses_file.is_file():
+        if not poses_file.exists():
             raise _missing_poses_error(self.folder, len(self.files))
         self._poses = parse_kitti_poses(poses_file)
         if len(self._poses) != len(self.files):
@@ -249,14 +410,8 @@ class CustomSequence(Sequence):
                 f"{poses_file}: {len(self._poses)} poses but {len(self.files)} scans in {self.folder}"
             )
         times = self.folder / "times.txt"
-        if times.is_file():
-            try:
-                t = np.array([float(v) for v in times.read_text().split()])
-            except ValueError as exc:
-                raise DatasetError(f"{times}: times are not numeric") from exc
-            if len(t) != len(self.files):
-                raise DatasetError(f"{times}: {len(t)} times but {len(self.files)} scans")
-            self._times = t
+        if times.exists():
+            self._times = parse_times(times, len(self.files), self.folder)
         else:
             self._times = np.arange(len(self.files)) * float(scan_period)
 

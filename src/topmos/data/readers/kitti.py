@@ -4,7 +4,9 @@
 
 * Points: float32 (N, 4) x, y, z, remission in the Velodyne frame (x forward, y left, z up).
 * Poses: ``poses.txt`` holds camera poses ``P_i = T_world<-cam0(i)``; the LiDAR poses are
-  ``inv(Tr) @ P_i @ Tr`` with ``Tr`` (LiDAR -> cam0) from ``calib.txt`` (no re-anchoring).
+  ``inv(Tr) @ P_i @ Tr`` with ``Tr`` (LiDAR -> cam0) from ``calib.txt`` (no re-anchoring). A pose
+  or calibration value that is not a finite number, or a pose that is not a rotation, is an error
+  naming the file and line (never a silently dropped window).
 * Labels (LiDAR-MOS convention): semantic id = low 16 bits, instance = high 16 bits; ids 0
   (unlabeled) and 1 (outlier) -> MOS unknown (-1, ignored), 251-259 -> moving, all others -> static.
   Sequences without a ``labels`` folder (the test split 11-21) have no labels (``mos`` is None).
@@ -51,6 +53,7 @@ def read_kitti_bin(path: Path) -> np.ndarray:
 
 def _read_kitti_bin_raw(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     """All rows (N, 4) of a ``.bin`` and the finite-row mask (None when all rows are finite)."""
+    check_scan_file(path)
     size = path.stat().st_size
     if size % 16:
         raise DatasetError(
@@ -63,17 +66,43 @@ def _read_kitti_bin_raw(path: Path) -> tuple[np.ndarray, np.ndarray | None]:
     return cloud, ok
 
 
+def read_text_lines(path: Path, what: str) -> list[str]:
+    """The lines of a small text file (poses, calibration, times); DatasetError naming the file
+    when it cannot be read as text."""
+    path = Path(path)
+    if path.is_dir():
+        raise DatasetError(f"{path}: is a folder, expected the {what} file")
+    try:
+        return path.read_bytes().decode("utf-8").splitlines()
+    except UnicodeDecodeError as exc:
+        raise DatasetError(
+            f"{path}: not a text file (byte {exc.start} is not UTF-8); expected the {what}"
+        ) from None
+    except OSError as exc:
+        raise DatasetError(f"{path}: cannot read the {what}: {exc.strerror or exc}") from None
+
+
+def _numbers(text: str, where: str, what: str) -> list[float]:
+    """The numbers of one line; DatasetError naming ``where`` (file:line) if one is not a number
+    or not finite (nan / inf)."""
+    try:
+        vals = [float(v) for v in text.split()]
+    except ValueError:
+        raise DatasetError(f"{where}: {what} is not numeric") from None
+    if not all(np.isfinite(vals)):
+        raise DatasetError(f"{where}: {what} holds a non-finite number (nan or inf)")
+    return vals
+
+
 def parse_kitti_matrix_file(path: Path) -> dict[str, np.ndarray]:
-    """``KEY: 12 floats`` lines of a calib file -> {KEY: (4, 4)}; blank lines skipped."""
+    """``KEY: 12 floats`` lines of a calib file -> {KEY: (4, 4)}; blank lines skipped; a value that
+    is not a finite number is a DatasetError naming the file, line and key."""
     out: dict[str, np.ndarray] = {}
-    for lineno, line in enumerate(Path(path).read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text_lines(path, "calibration"), 1):
         if not line.strip() or ":" not in line:
             continue
         key, _, rest = line.partition(":")
-        try:
-            vals = [float(v) for v in rest.split()]
-        except ValueError as exc:
-            raise DatasetError(f"{path}:{lineno}: {key.strip()} is not numeric") from exc
+        vals = _numbers(rest, f"{path}:{lineno}", key.strip())
         if len(vals) != 12:
             continue  # e.g. calib_time or other non-matrix entries
         T = np.eye(4)
@@ -82,25 +111,60 @@ def parse_kitti_matrix_file(path: Path) -> dict[str, np.ndarray]:
     return out
 
 
+#: largest deviation of a pose's rotation part from an orthonormal matrix that is accepted
+ROTATION_TOLERANCE = 1e-2
+
+
+def check_rotation(R: np.ndarray, where: str) -> None:
+    """DatasetError naming ``where`` unless ``R`` (3, 3) is a rotation (orthonormal, det +1)."""
+    err = float(np.abs(R.T @ R - np.eye(3)).max())
+    if err > ROTATION_TOLERANCE or np.linalg.det(R) < 0:
+        raise DatasetError(
+            f"{where}: the pose's 3x3 part is not a rotation (|R^T R - I| = {err:.3g}, "
+            f"det {np.linalg.det(R):.3g}); expected a rigid sensor->world transform"
+        )
+
+
 def parse_kitti_poses(path: Path) -> np.ndarray:
-    """(S, 4, 4) poses from a KITTI poses file (12 floats = row-major 3x4 per line)."""
+    """(S, 4, 4) poses from a KITTI poses file (12 floats = row-major 3x4 per line).
+
+    A line that is not 12 finite numbers or whose 3x3 part is not a rotation is a DatasetError
+    naming the file and the line.
+    """
     path = Path(path)
     rows = []
-    for lineno, line in enumerate(path.read_text().splitlines(), 1):
+    for lineno, line in enumerate(read_text_lines(path, "poses"), 1):
         if not line.strip():
             continue
-        try:
-            vals = [float(v) for v in line.split()]
-        except ValueError as exc:
-            raise DatasetError(f"{path}:{lineno}: pose line is not numeric") from exc
+        vals = _numbers(line, f"{path}:{lineno}", "pose line")
         if len(vals) != 12:
             raise DatasetError(f"{path}:{lineno}: expected 12 numbers per pose, got {len(vals)}")
         T = np.eye(4)
         T[:3, :] = np.reshape(vals, (3, 4))
+        check_rotation(T[:3, :3], f"{path}:{lineno}")
         rows.append(T)
     if not rows:
         return np.zeros((0, 4, 4))
     return np.stack(rows)
+
+
+def parse_times(path: Path, n_scans: int, folder: Path) -> np.ndarray:
+    """(S,) seconds from a ``times.txt`` (whitespace separated), one per scan; DatasetError
+    naming the file (and line) for a value that is not a finite number or a wrong count."""
+    values: list[float] = []
+    for lineno, line in enumerate(read_text_lines(path, "times"), 1):
+        values += _numbers(line, f"{path}:{lineno}", "time")
+    if len(values) != n_scans:
+        raise DatasetError(f"{path}: {len(values)} times but {n_scans} scans in {folder}")
+    return np.asarray(values, np.float64)
+
+
+def check_scan_file(path: Path) -> None:
+    """DatasetError if the scan ``path`` is not a regular file (a folder named like a scan)."""
+    if path.is_dir():
+        raise DatasetError(f"{path}: a folder named like a scan file; expected a point file")
+    if not path.is_file():
+        raise DatasetError(f"{path}: scan file missing")
 
 
 def decode_kitti_labels(raw: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
@@ -123,10 +187,16 @@ class KittiSequence(Sequence):
         self.scan_files = sorted(vel.glob("*.bin"))
         if not self.scan_files:
             raise DatasetError(f"{vel}: no .bin scans")
+        for f in self.scan_files:
+            if not f.is_file():
+                check_scan_file(f)
         lab = self.folder / "labels"
         self.label_files: list[Path] | None = None
         if lab.is_dir():
             files = sorted(lab.glob("*.label"))
+            for f in files:
+                if f.is_dir():
+                    raise DatasetError(f"{f}: a folder named like a label file")
             by_stem = {f.stem: f for f in files}
             missing = [f.name for f in self.scan_files if f.stem not in by_stem]
             if missing:
@@ -158,6 +228,8 @@ class KittiSequence(Sequence):
         if len(cam) != len(self):
             raise DatasetError(f"{path}: {len(cam)} pose lines but {len(self)} scans in velodyne/")
         Tr = self.calib_tr
+        if abs(np.linalg.det(Tr)) < 1e-9:
+            raise DatasetError(f"{self.folder / 'calib.txt'}: Tr is singular (not invertible)")
         return np.linalg.inv(Tr) @ cam @ Tr
 
     @cached_property
@@ -166,13 +238,7 @@ class KittiSequence(Sequence):
         if not path.is_file():
             warnings.warn(f"{path}: missing, assuming 10 Hz scans", stacklevel=2)
             return np.arange(len(self)) * 0.1
-        try:
-            t = np.array([float(v) for v in path.read_text().split()])
-        except ValueError as exc:
-            raise DatasetError(f"{path}: times are not numeric") from exc
-        if len(t) != len(self):
-            raise DatasetError(f"{path}: {len(t)} times but {len(self)} scans in velodyne/")
-        return t
+        return parse_times(path, len(self), self.folder / "velodyne")
 
     def poses(self) -> np.ndarray:
         return self._poses.copy()
@@ -186,6 +252,8 @@ class KittiSequence(Sequence):
         semantic = instance = mos = None
         if self.label_files is not None:
             lpath = self.label_files[index]
+            if not lpath.is_file():
+                raise DatasetError(f"{lpath}: label file missing")
             size = lpath.stat().st_size
             if size % 4 or size // 4 != len(cloud):
                 raise DatasetError(

@@ -8,8 +8,10 @@
   ``get_sample_data`` returns, vectorized: tested against it), velocity from ``box_velocity``
   rotated into that frame.
 * MOS labels, instance ids and the ego mask: :mod:`topmos.data.readers.nuscenes_labels` (the
-  paper's refinement), from the label cache written by ``topmos labels nuscenes`` when present,
-  computed on the fly otherwise.
+  paper's refinement), from the label cache written by ``topmos labels nuscenes`` when present
+  (each entry checked against the fingerprint of its inputs: a stale one is an error, and so is
+  a keyframe missing from a started cache unless ``allow_partial``), computed on the fly when no
+  cache of the rule exists.
 * Semantics: ``extras["lidarseg"]`` (32-class index), ``extras["semantic16"]`` (16-class challenge
   index, :data:`topmos.data.classes.NUSC_32_TO_16`) and the internal ``semantic`` class.
 * Settings (never code edits): ``version`` (``v1.0-mini``, ``v1.0-trainval``, ...; detected when
@@ -35,6 +37,9 @@ from topmos.data.readers.nuscenes_labels import (
     KeyframeLabels,
     default_cache_dir,
     keyframe_labels,
+    label_fingerprint,
+    label_inputs,
+    label_manifest_rule,
     load_scene_labels,
     rule_id,
 )
@@ -114,12 +119,31 @@ def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
     )
 
 
+def _check_record(nusc: Any, table: str, rec: dict) -> None:
+    """DatasetError naming the table file and the token unless the record's translation and
+    rotation (a quaternion) are finite numbers and the quaternion is not zero."""
+    where = f"{Path(nusc.dataroot) / nusc.version / f'{table}.json'}: token {rec.get('token')}"
+    try:
+        t = np.asarray(rec["translation"], np.float64)
+        q = np.asarray(rec["rotation"], np.float64)
+    except (KeyError, TypeError, ValueError):
+        raise DatasetError(f"{where}: translation / rotation are not lists of numbers") from None
+    if t.shape != (3,) or q.shape != (4,):
+        raise DatasetError(f"{where}: translation must be 3 numbers and rotation 4 (a quaternion)")
+    if not (np.isfinite(t).all() and np.isfinite(q).all()):
+        raise DatasetError(f"{where}: non-finite translation or rotation (nan or inf)")
+    if not np.linalg.norm(q) > 1e-6:
+        raise DatasetError(f"{where}: the rotation quaternion is zero")
+
+
 def _pose(nusc: Any, sd: dict) -> np.ndarray:
     from nuscenes.utils.geometry_utils import transform_matrix
     from pyquaternion import Quaternion
 
     cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
     ep = nusc.get("ego_pose", sd["ego_pose_token"])
+    _check_record(nusc, "calibrated_sensor", cs)
+    _check_record(nusc, "ego_pose", ep)
     return transform_matrix(ep["translation"], Quaternion(ep["rotation"])) @ transform_matrix(
         cs["translation"], Quaternion(cs["rotation"])
     )
@@ -167,30 +191,50 @@ class NuScenesSequence(Sequence):
             self.dataset.label_cache / f"{self.name}.npz", self.dataset.label_rule
         )
 
-    def _points(self, index: int) -> tuple[np.ndarray, np.ndarray | None, Path]:
-        """Finite rows (N, 5), their lidarseg labels (N,) or None, and the file path."""
+    def _raw(self, index: int) -> tuple[np.ndarray, np.ndarray | None, Path]:
+        """Every row (N, 5) of the keyframe's LiDAR file, its lidarseg labels (N,) or None, and
+        the file path."""
         tok = self.sd_tokens[index]
         path = Path(self.nusc.get_sample_data_path(tok))
         cloud = read_pcd_bin(path)
         seg = None
         seg_rec = self.dataset.lidarseg_file(tok)
         if seg_rec is not None:
+            if not Path(seg_rec).is_file():
+                raise DatasetError(f"{seg_rec}: lidarseg file missing")
             seg = np.fromfile(seg_rec, dtype=np.uint8)
             if len(seg) != len(cloud):
                 raise DatasetError(
                     f"{seg_rec}: {len(seg)} lidarseg labels but {path.name} has {len(cloud)} points"
                 )
+        return cloud, seg, path
+
+    def _points(self, index: int) -> tuple[np.ndarray, np.ndarray | None, Path]:
+        """Finite rows (N, 5), their lidarseg labels (N,) or None, and the file path."""
+        return self._read(index)[:3]
+
+    def _read(self, index: int) -> tuple[np.ndarray, np.ndarray | None, Path, str]:
+        """Finite rows (N, 5), their lidarseg labels (N,) or None, the file path, and the
+        fingerprint of the keyframe's label inputs."""
+        cloud, seg, path = self._raw(index)
+        fingerprint = label_fingerprint(
+            cloud, seg, label_inputs(self.nusc, self.sd_tokens[index], self.instance_ids)
+        )
         ok = finite_mask(cloud[:, :3], path)
         if ok is not None:
             cloud = cloud[ok]
             seg = None if seg is None else seg[ok]
         check_not_empty(len(cloud), path)
-        return cloud, seg, path
+        return cloud, seg, path, fingerprint
+
+    def label_fingerprint(self, index: int) -> str:
+        """The fingerprint of what keyframe ``index``'s labels are computed from."""
+        return self._read(index)[3]
 
     def compute_labels(self, index: int) -> KeyframeLabels:
-        """The refined MOS labels of keyframe ``index`` (no cache)."""
-        cloud, seg, _ = self._points(index)
-        return keyframe_labels(
+        """The refined MOS labels of keyframe ``index`` (no cache), with their input fingerprint."""
+        cloud, seg, _, fingerprint = self._read(index)
+        labels = keyframe_labels(
             self.nusc,
             self.sd_tokens[index],
             cloud[:, :3],
@@ -199,12 +243,42 @@ class NuScenesSequence(Sequence):
             box_margin=self.dataset.box_margin,
             shutter_window=self.dataset.shutter_window,
         )
+        labels.fingerprint = fingerprint
+        return labels
+
+    def cached_labels(self, index: int, fingerprint: str) -> KeyframeLabels | None:
+        """The cached labels of keyframe ``index`` if they were computed from these inputs; None
+        when the cache has none (and may lack them: no cache of this rule, or ``allow_partial``);
+        DatasetError for a stale entry or a cache of this rule that lacks the keyframe."""
+        tok = self.sd_tokens[index]
+        path = self.dataset.label_cache / f"{self.name}.npz"
+        labels = (self._cached_labels or {}).get(tok)
+        rebuild = f"`topmos labels nuscenes {self.dataset.root} --version {self.dataset.version}`"
+        if labels is None:
+            if self.dataset.label_cache_started and not self.dataset.allow_partial:
+                raise DatasetError(
+                    f"{path}: the label cache {self.dataset.label_cache} has no labels for "
+                    f"{self.name} keyframe {index} ({self.dataset.label_coverage()}); complete it "
+                    f"with {rebuild}, or pass the reader option allow_partial=true to compute "
+                    "the missing labels on the fly"
+                )
+            return None
+        if labels.fingerprint != fingerprint:
+            why = (
+                "written before input fingerprints"
+                if not labels.fingerprint
+                else "its inputs (points, lidarseg, annotations or poses) changed"
+            )
+            raise DatasetError(
+                f"{path}: stale cached labels of {self.name} keyframe {index} ({why}); "
+                f"recompute them with {rebuild}"
+            )
+        return labels
 
     def load(self, index: int) -> Scan:
-        tok = self.sd_tokens[index]
-        cloud, seg, path = self._points(index)
-        labels = (self._cached_labels or {}).get(tok)
-        if labels is None or len(labels.mos) != len(cloud):
+        cloud, seg, path, fingerprint = self._read(index)
+        labels = self.cached_labels(index, fingerprint)
+        if labels is None:
             labels = self.compute_labels(index)
         state = dict(zip(labels.ann_tokens, labels.ann_state.tolist(), strict=True))
         pose = self._poses[index]
@@ -301,8 +375,10 @@ class NuScenesDataset(Dataset):
         verbose: bool = False,
         box_margin: float = BOX_MARGIN,
         shutter_window: tuple[float, float] | None = SHUTTER_WINDOW,
+        allow_partial: bool = False,
     ):
         super().__init__(root)
+        self.allow_partial = bool(allow_partial)
         self.box_margin = float(box_margin)
         self.shutter_window = None if shutter_window is None else tuple(shutter_window)
         self.label_rule = rule_id(self.box_margin, self.shutter_window)
@@ -340,6 +416,8 @@ class NuScenesDataset(Dataset):
         self.label_cache = (
             Path(label_cache) if label_cache is not None else default_cache_dir(self.root, version)
         )
+        #: a label cache of this rule was started in label_cache: it must cover what is read
+        self.label_cache_started = label_manifest_rule(self.label_cache) == self.label_rule
         self._scenes = {s["name"]: s for s in self.nusc.scene}
         self._splits = _official_splits(version)
         custom = vdir / "splits.json"
@@ -349,6 +427,14 @@ class NuScenesDataset(Dataset):
             r["sample_data_token"]: self.root / r["filename"]
             for r in getattr(self.nusc, "lidarseg", [])
         }
+
+    def label_coverage(self) -> str:
+        """How many scenes have a label file of this rule in the cache, e.g. ``3 of 10 scenes``."""
+        have = sum(
+            load_scene_labels(self.label_cache / f"{n}.npz", self.label_rule) is not None
+            for n in self.sequence_names()
+        )
+        return f"the cache covers {have} of {len(self._scenes)} scenes"
 
     def lidarseg_file(self, sd_token: str) -> Path | None:
         return self._lidarseg.get(sd_token)

@@ -26,10 +26,21 @@ ego-vehicle footprint (:data:`EGO_BOX`, ego frame) are ego points, all others st
 :func:`topmos.pipelines.labels.build_label_cache` writes the labels of every keyframe once (one
 ``.npz`` per scene, atomic, resumable) and returns statistics; the reader uses the cache when it
 is there.
+
+The cache knows its inputs: every keyframe's labels carry the fingerprint of what they were
+computed from (:func:`label_fingerprint`: the LiDAR file's points, the lidarseg labels, the
+keyframe's annotations with the neighbouring ones their velocities come from, the ego poses
+of the keyframe and of its neighbouring sweeps, the calibration); the rule and its settings
+(:func:`rule_id`) are the cache's key. A rebuild recomputes exactly the keyframes whose
+fingerprint changed; the reader refuses a stale entry and, once a cache of its rule was
+started (``labels.json``), a cache that does not cover the keyframes it reads (unless
+``allow_partial``: the missing ones are then computed on the fly).
 """
 
 from __future__ import annotations
 
+import hashlib
+import json
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -46,6 +57,7 @@ from topmos.data.classes import (
     SPEED_THRESHOLDS,
     nusc_category_group,
 )
+from topmos.data.readers import DatasetError
 from topmos.io import atomic_write
 
 #: bump when the rule changes: caches written by another rule are recomputed
@@ -130,6 +142,7 @@ class KeyframeLabels:
     ann_state: np.ndarray
     ann_speed: np.ndarray
     ego_speed: float
+    fingerprint: str | None = None  # of the inputs (label_fingerprint); None: not recorded
 
 
 def keyframe_labels(
@@ -250,9 +263,97 @@ def keyframe_labels(
     )
 
 
+# --- what the labels of a keyframe are computed from ---------------------------------------------
+def _pose_record(nusc: Any, sd_token: str) -> dict[str, Any]:
+    sd = nusc.get("sample_data", sd_token)
+    ep = nusc.get("ego_pose", sd["ego_pose_token"])
+    cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
+    return {
+        "timestamp": sd["timestamp"],
+        "ego": [ep["translation"], ep["rotation"]],
+        "sensor": [cs["translation"], cs["rotation"]],
+    }
+
+
+def label_inputs(nusc: Any, sd_token: str, instance_ids: dict[str, int]) -> dict[str, Any]:
+    """The table records the labels of keyframe ``sd_token`` depend on, as plain data: its
+    annotations (category, attributes, box, scene instance id, and the position and time of the
+    previous / next annotation, which give the devkit's velocity), the ego and sensor poses of
+    the keyframe and of its neighbouring sweeps (the ego speed)."""
+    sd = nusc.get("sample_data", sd_token)
+    sample = nusc.get("sample", sd["sample_token"])
+    anns = []
+    for tok in sorted(sample["anns"]):
+        a = nusc.get("sample_annotation", tok)
+        neighbours = []
+        for nb in (a["prev"], a["next"]):
+            if nb:
+                b = nusc.get("sample_annotation", nb)
+                neighbours.append(
+                    [b["translation"], nusc.get("sample", b["sample_token"])["timestamp"]]
+                )
+            else:
+                neighbours.append(None)
+        anns.append(
+            {
+                "token": tok,
+                "category": a["category_name"],
+                "attributes": sorted(
+                    nusc.get("attribute", t)["name"] for t in a["attribute_tokens"]
+                ),
+                "box": [a["translation"], a["size"], a["rotation"]],
+                "instance": instance_ids.get(a["instance_token"], 0),
+                "neighbours": neighbours,
+            }
+        )
+    poses = [_pose_record(nusc, t) if t else None for t in (sd_token, sd["prev"], sd["next"])]
+    return {"sample_timestamp": sample["timestamp"], "annotations": anns, "poses": poses}
+
+
+def label_fingerprint(
+    cloud: np.ndarray, lidarseg: np.ndarray | None, inputs: dict[str, Any]
+) -> str:
+    """The fingerprint (32 hex digits) of a keyframe's label inputs: every row of its LiDAR file
+    ``cloud`` (N, 5) float32 as stored, its lidarseg labels (N,) uint8 or None, and
+    :func:`label_inputs`."""
+    h = hashlib.sha256(b"topmos.nuscenes-labels.v1")
+    c = np.ascontiguousarray(cloud, dtype="<f4")
+    h.update(f"{c.shape};".encode())
+    h.update(c.data)
+    if lidarseg is not None:
+        seg = np.ascontiguousarray(lidarseg, dtype=np.uint8)
+        h.update(f"seg{seg.shape};".encode())
+        h.update(seg.data)
+    h.update(json.dumps(inputs, sort_keys=True, separators=(",", ":")).encode())
+    return h.hexdigest()[:32]
+
+
 # --- cache ---------------------------------------------------------------------------------------
+#: written when a cache build starts: its rule and the scenes it covers once complete
+MANIFEST = "labels.json"
+
+
 def default_cache_dir(dataroot: Path, version: str) -> Path:
     return Path(dataroot) / "topmos_labels" / version
+
+
+def write_label_manifest(cache_dir: Path, rule: str, scenes: list[str]) -> None:
+    """Record that a cache of ``rule`` for ``scenes`` is being built (before the first scene)."""
+    atomic_write(
+        Path(cache_dir) / MANIFEST, json.dumps({"rule": rule, "scenes": scenes}, indent=1) + "\n"
+    )
+
+
+def label_manifest_rule(cache_dir: Path) -> str | None:
+    """The rule of the cache in ``cache_dir`` (None: no cache was started there)."""
+    path = Path(cache_dir) / MANIFEST
+    if not path.is_file():
+        return None
+    try:
+        rule = json.loads(path.read_text()).get("rule")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return rule if isinstance(rule, str) else None
 
 
 def rule_id(
@@ -276,6 +377,7 @@ def save_scene_labels(
         arrays[f"{tok}/ann_state"] = lab.ann_state
         arrays[f"{tok}/ann_speed"] = lab.ann_speed
         arrays[f"{tok}/ego_speed"] = np.array(lab.ego_speed)
+        arrays[f"{tok}/fingerprint"] = np.array(lab.fingerprint or "")
     atomic_write(path, lambda f: np.savez_compressed(f, **arrays))
 
 
@@ -283,19 +385,28 @@ def load_scene_labels(path: Path, rule: str | None = None) -> dict[str, Keyframe
     """A scene's cached labels, or None when absent or written by another rule / settings."""
     if not path.is_file():
         return None
-    with np.load(path, allow_pickle=False) as z:
-        if "rule" not in z.files or str(z["rule"]) != (rule or rule_id()):
-            return None
-        toks = sorted({k.split("/")[0] for k in z.files if "/" in k})
-        return {
-            t: KeyframeLabels(
-                mos=z[f"{t}/mos"],
-                instance=z[f"{t}/instance"],
-                ego_mask=z[f"{t}/ego_mask"],
-                ann_tokens=[str(s) for s in z[f"{t}/ann_tokens"]],
-                ann_state=z[f"{t}/ann_state"],
-                ann_speed=z[f"{t}/ann_speed"],
-                ego_speed=float(z[f"{t}/ego_speed"]),
-            )
-            for t in toks
-        }
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            if "rule" not in z.files or str(z["rule"]) != (rule or rule_id()):
+                return None
+            toks = sorted({k.split("/")[0] for k in z.files if "/" in k})
+            return {
+                t: KeyframeLabels(
+                    mos=z[f"{t}/mos"],
+                    instance=z[f"{t}/instance"],
+                    ego_mask=z[f"{t}/ego_mask"],
+                    ann_tokens=[str(s) for s in z[f"{t}/ann_tokens"]],
+                    ann_state=z[f"{t}/ann_state"],
+                    ann_speed=z[f"{t}/ann_speed"],
+                    ego_speed=float(z[f"{t}/ego_speed"]),
+                    fingerprint=str(z[f"{t}/fingerprint"])
+                    if f"{t}/fingerprint" in z.files
+                    else None,
+                )
+                for t in toks
+            }
+    except (OSError, ValueError, KeyError, EOFError) as exc:  # a corrupt or truncated file
+        raise DatasetError(
+            f"{path}: corrupt label cache file ({type(exc).__name__}); rebuild it with "
+            "`topmos labels nuscenes DATAROOT --force`"
+        ) from None
