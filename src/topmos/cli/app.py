@@ -36,11 +36,17 @@ USER_OS_ERRORS = (
 
 
 def error_message(exc: BaseException | str) -> str:
-    """The one-line message of a user error (an OSError of the system: ``file: reason``)."""
+    """The one-line message of a user error (an OSError of the system: ``file: reason``; an
+    error re-raised from a data-loader worker: the worker's own message)."""
     if isinstance(exc, OSError) and exc.filename is not None and exc.strerror:
         where = f"{exc.filename}" + (f" -> {exc.filename2}" if exc.filename2 else "")
         return one_line(f"{where}: {exc.strerror}")
-    return one_line(str(exc))
+    text = str(exc)
+    if text.startswith("Caught ") and "Original Traceback" in text:  # torch's worker wrapper
+        last = [ln for ln in text.splitlines() if ln.strip()][-1]
+        name, sep, message = last.partition(": ")
+        text = message if sep and "Error" in name else last
+    return one_line(text)
 
 
 def fail(exc: BaseException | str, code: int = 1) -> NoReturn:

@@ -24,6 +24,7 @@ from torch.utils.data import Dataset
 
 from topmos.config import DataSettings
 from topmos.data.objects import object_index_from_scan
+from topmos.data.readers import DatasetError
 from topmos.data.sample import KeyframeSamples, current_mask
 from topmos.data.scan import Sequence
 from topmos.geometry.augment import Augmentation, AugmentConfig
@@ -71,7 +72,7 @@ class MOSDataset(KeyframeSamples, Dataset):
         if keyframes is None:
             keyframes = sample_keyframes(sequences, None, 0)
         if not keyframes:
-            raise ValueError("no scans to load: the sequences are empty")
+            raise DatasetError("no scans to load: the sequences are empty")
         # MOS needs no adjacent target scans, whatever the settings say
         super().__init__(sequences, data.window.for_inputs(), keyframes)
 
@@ -82,7 +83,7 @@ class MOSDataset(KeyframeSamples, Dataset):
         where = cur.name or f"{sample.sequence}[{k}]"
         if cur.mos is None:
             if self.require_labels:
-                raise ValueError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
+                raise DatasetError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
             mos = np.full(len(cur), -1, np.int64)
         else:
             mos = cur.mos.astype(np.int64)

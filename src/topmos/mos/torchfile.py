@@ -121,18 +121,28 @@ def verify(obj: Any, path: str | Path, error: type[CheckpointError] = Checkpoint
     return True
 
 
-_GLOBAL = re.compile(r"GLOBAL ([\w.]+)|Unsupported global: ([\w.]+)|global ([\w.]+)")
+_GLOBAL = re.compile(r"GLOBAL ([\w.]+)|Unsupported global: ([\w.]+)")
+_REFUSED = re.compile(r"WeightsUnpickler error: (.*)", re.S)
 
 
-def _describe_refusal(exc: BaseException) -> str:
-    text = str(exc)
-    m = _GLOBAL.search(text)
-    name = next((g for g in m.groups() if g), None) if m else None
-    what = f"the global {name!r}" if name else "an object that is not a tensor or a plain value"
+def _describe_refusal(exc: BaseException) -> str | None:
+    """The message for a pickle that asks for a global (code) safe loading refuses; None for a
+    file whose pickle is merely broken."""
+    m = _GLOBAL.search(str(exc))
+    if m is None:
+        return None
+    name = next(g for g in m.groups() if g)
     return (
-        f"refused: its pickle asks for {what}, which a checkpoint never needs (it could run code); "
-        "topmos loads only tensors and plain values (weights_only=True); nothing in it was run"
+        f"refused: its pickle asks for the global {name!r}, which a checkpoint never needs (it "
+        "could run code); topmos loads only tensors and plain values (weights_only=True); "
+        "nothing in it was run"
     )
+
+
+def _unpickler_problem(exc: BaseException) -> str:
+    m = _REFUSED.search(str(exc))
+    text = m.group(1) if m else str(exc)
+    return one_line(text.split("Check the documentation")[0])[:160]
 
 
 def safe_load(
@@ -156,9 +166,12 @@ def safe_load(
         with allowed:
             obj = torch.load(p, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as exc:
-        if "weights only" in str(exc).lower() or "weights_only" in str(exc):
-            raise error(f"{p}: {_describe_refusal(exc)}") from None
-        raise error(f"{p}: not a readable {what} (corrupt pickle: {one_line(exc)[:160]})") from None
+        refusal = _describe_refusal(exc)
+        if refusal is not None:
+            raise error(f"{p}: {refusal}") from None
+        raise error(
+            f"{p}: not a readable {what}: corrupt or not a torch file ({_unpickler_problem(exc)})"
+        ) from None
     except (RuntimeError, EOFError, zipfile.BadZipFile, OSError, ValueError, KeyError) as exc:
         raise error(
             f"{p}: not a readable {what}: truncated, corrupt or not a torch file "

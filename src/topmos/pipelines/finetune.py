@@ -20,7 +20,9 @@ from typing import Any
 import lightning as L
 
 from topmos.config import SELECTION_METRICS, FinetuneConfig
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset, open_sequences
+from topmos.mos.checkpoint import encoder_weights
 from topmos.pipelines.evaluate import evaluate_checkpoint
 from topmos.training.fewshot import FewShotSplit, select_fewshot
 from topmos.training.finetune import FinetuneResult, fit_mos, write_summary
@@ -38,7 +40,7 @@ def fewshot_sequences(
         ds = open_dataset(data_path, kind=config.data.kind, **config.data.options)
         val_seqs = ds.sequences(fs.val_split)
         if not val_seqs:
-            raise ValueError(f"{data_path}: validation split {fs.val_split!r} has no sequences")
+            raise DatasetError(f"{data_path}: validation split {fs.val_split!r} has no sequences")
         val_named = [s.name for s in val_seqs]
         by_name.update({s.name: s for s in val_seqs})
     split = select_fewshot(
@@ -52,7 +54,7 @@ def run_finetune(
     data_path: str | Path,
     out_dir: str | Path,
     init: str | Path | None = None,
-    resume: bool = False,
+    resume: bool | str | Path = False,
     test: bool = True,
     devices: int = 1,
     accelerator: str = "auto",
@@ -65,6 +67,8 @@ def run_finetune(
     (without it an ``out_dir`` holding checkpoints is refused). test: evaluate the test split with
     both selected checkpoints at the end. Returns a :class:`FinetuneResult`.
     """
+    if init is not None:  # a bad or unsafe --init file is refused before any data is read
+        encoder_weights(init)
     split, train_seqs, val_seqs = fewshot_sequences(data_path, config)
     result = fit_mos(
         config,

@@ -8,6 +8,9 @@ from typing import Any
 
 import numpy as np
 
+from topmos.config import ConfigError
+from topmos.data.readers import DatasetError
+
 
 @dataclass(frozen=True)
 class FewShotSplit:
@@ -39,14 +42,14 @@ def select_fewshot(
     also in ``val_names``). Returned lists keep the shuffled order.
     """
     if not 0.0 < fraction <= 1.0:
-        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+        raise ConfigError(f"fewshot.fraction must be in (0, 1], got {fraction}")
     names = list(dict.fromkeys(train_names))
     if len(names) != len(train_names):
-        raise ValueError("training sequence names are not unique")
+        raise DatasetError(f"training sequence names are not unique: {sorted(train_names)}")
     order = [names[i] for i in np.random.default_rng([seed, 11]).permutation(len(names))]
     if val_names is None:
         if len(order) < 2:
-            raise ValueError(
+            raise DatasetError(
                 f"the training split has {len(order)} sequence(s); at least 2 are needed to carve "
                 "a validation set from it (or give fewshot.val_split)"
             )
@@ -56,6 +59,6 @@ def select_fewshot(
         val = list(val_names)
         pool = [n for n in order if n not in set(val)]
         if not pool:
-            raise ValueError("no training sequences left after removing the validation split")
+            raise DatasetError("no training sequences left after removing the validation split")
     n_train = min(max(1, int(math.floor(fraction * len(pool) + 0.5))), len(pool))
     return FewShotSplit(train=pool[:n_train], val=val, pool=pool, fraction=fraction, seed=seed)

@@ -35,6 +35,7 @@ from topmos.data.readers.nuscenes_labels import (
     BOX_MARGIN,
     SHUTTER_WINDOW,
     KeyframeLabels,
+    check_pose_record,
     default_cache_dir,
     keyframe_labels,
     label_fingerprint,
@@ -119,31 +120,14 @@ def quaternions_to_matrices(q: np.ndarray) -> np.ndarray:
     )
 
 
-def _check_record(nusc: Any, table: str, rec: dict) -> None:
-    """DatasetError naming the table file and the token unless the record's translation and
-    rotation (a quaternion) are finite numbers and the quaternion is not zero."""
-    where = f"{Path(nusc.dataroot) / nusc.version / f'{table}.json'}: token {rec.get('token')}"
-    try:
-        t = np.asarray(rec["translation"], np.float64)
-        q = np.asarray(rec["rotation"], np.float64)
-    except (KeyError, TypeError, ValueError):
-        raise DatasetError(f"{where}: translation / rotation are not lists of numbers") from None
-    if t.shape != (3,) or q.shape != (4,):
-        raise DatasetError(f"{where}: translation must be 3 numbers and rotation 4 (a quaternion)")
-    if not (np.isfinite(t).all() and np.isfinite(q).all()):
-        raise DatasetError(f"{where}: non-finite translation or rotation (nan or inf)")
-    if not np.linalg.norm(q) > 1e-6:
-        raise DatasetError(f"{where}: the rotation quaternion is zero")
-
-
 def _pose(nusc: Any, sd: dict) -> np.ndarray:
     from nuscenes.utils.geometry_utils import transform_matrix
     from pyquaternion import Quaternion
 
     cs = nusc.get("calibrated_sensor", sd["calibrated_sensor_token"])
     ep = nusc.get("ego_pose", sd["ego_pose_token"])
-    _check_record(nusc, "calibrated_sensor", cs)
-    _check_record(nusc, "ego_pose", ep)
+    check_pose_record(nusc, "calibrated_sensor", cs)
+    check_pose_record(nusc, "ego_pose", ep)
     return transform_matrix(ep["translation"], Quaternion(ep["rotation"])) @ transform_matrix(
         cs["translation"], Quaternion(cs["rotation"])
     )

@@ -112,6 +112,23 @@ def speed_state(speed: float, thresholds: tuple[float, float]) -> int:
     return MOS_STATIC if speed < lo else MOS_MOVING if speed > hi else MOS_UNKNOWN
 
 
+def check_pose_record(nusc: Any, table: str, rec: dict) -> None:
+    """DatasetError naming the table file and the token unless the record's translation and
+    rotation (a quaternion) are finite numbers and the quaternion is not zero."""
+    where = f"{Path(nusc.dataroot) / nusc.version / f'{table}.json'}: token {rec.get('token')}"
+    try:
+        t = np.asarray(rec["translation"], np.float64)
+        q = np.asarray(rec["rotation"], np.float64)
+    except (KeyError, TypeError, ValueError):
+        raise DatasetError(f"{where}: translation / rotation are not lists of numbers") from None
+    if t.shape != (3,) or q.shape != (4,):
+        raise DatasetError(f"{where}: translation must be 3 numbers and rotation 4 (a quaternion)")
+    if not (np.isfinite(t).all() and np.isfinite(q).all()):
+        raise DatasetError(f"{where}: non-finite translation or rotation (nan or inf)")
+    if not np.linalg.norm(q) > 1e-6:
+        raise DatasetError(f"{where}: the rotation quaternion is zero")
+
+
 def ego_speed(nusc: Any, sd_token: str) -> float:
     """Horizontal ego speed (m/s) at a LiDAR sample_data from the neighbouring ego poses."""
     sd = nusc.get("sample_data", sd_token)
@@ -120,6 +137,8 @@ def ego_speed(nusc: Any, sd_token: str) -> float:
     if first == last:
         return float("nan")
     a, b = nusc.get("sample_data", first), nusc.get("sample_data", last)
+    for rec in (a, b):
+        check_pose_record(nusc, "ego_pose", nusc.get("ego_pose", rec["ego_pose_token"]))
     pa = np.asarray(nusc.get("ego_pose", a["ego_pose_token"])["translation"])
     pb = np.asarray(nusc.get("ego_pose", b["ego_pose_token"])["translation"])
     dt = (b["timestamp"] - a["timestamp"]) * 1e-6
