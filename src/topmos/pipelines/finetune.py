@@ -22,6 +22,7 @@ import lightning as L
 from topmos.config import SELECTION_METRICS, FinetuneConfig
 from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset, open_sequences
+from topmos.io import check_output_dir
 from topmos.mos.checkpoint import encoder_weights
 from topmos.pipelines.evaluate import evaluate_checkpoint
 from topmos.training.fewshot import FewShotSplit, select_fewshot
@@ -67,6 +68,7 @@ def run_finetune(
     (without it an ``out_dir`` holding checkpoints is refused). test: evaluate the test split with
     both selected checkpoints at the end. Returns a :class:`FinetuneResult`.
     """
+    check_output_dir(out_dir, "run folder")  # bad paths and files first, before any data
     if init is not None:  # a bad or unsafe --init file is refused before any data is read
         encoder_weights(init)
     split, train_seqs, val_seqs = fewshot_sequences(data_path, config)

@@ -204,6 +204,7 @@ class KittiSequence(Sequence):
                     f"{lab}: no label file for {len(missing)} scans (first: {missing[0]})"
                 )
             self.label_files = [by_stem[f.stem] for f in self.scan_files]
+        self._poses  # noqa: B018 - read now: a bad poses.txt is an error before any work starts
 
     def __len__(self) -> int:
         return len(self.scan_files)
