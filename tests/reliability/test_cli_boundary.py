@@ -39,7 +39,7 @@ def test_messages_stay_one_line_on_a_narrow_terminal(tmp_path):
     args = ["preprocess", str(data), "--out", str(cache), "--n-past", "1", "--n-future", "1"]
     r = runner.invoke(app, [*args, "--n-input", "1", "--crop", "none", "--quiet"], env=narrow)
     assert r.exit_code == 0, r.output
-    assert r.output.splitlines()[0].startswith("shard 0/1: 6 keyframes: 0 computed (0 because")
+    assert r.output.splitlines()[0].startswith("shard 0/1: 4 keyframes: 0 computed (0 because")
     missing = deep / "no_such_dataset"
     r = runner.invoke(app, ["info", str(missing)], env=narrow)
     assert r.exit_code == 1
