@@ -66,6 +66,8 @@ def find_scan_folders(root: Path) -> list[Path]:
 # data, an unknown type or size, a missing name is a DatasetError naming the file; never a
 # silently shorter scan or a KeyError / IndexError.
 
+#: the largest COUNT of one PCD field accepted (descriptors such as VFH have a few hundred)
+MAX_PCD_COUNT = 4096
 #: PCD TYPE letter -> numpy kind, and the SIZE values each allows
 _PCD_TYPES = {"F": ("f", (4, 8)), "I": ("i", (1, 2, 4, 8)), "U": ("u", (1, 2, 4, 8))}
 
@@ -140,8 +142,10 @@ def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray]:
                 f"{path}: PCD field {name!r}: SIZE {size} is not valid for TYPE {t} "
                 f"({', '.join(map(str, _PCD_TYPES[t][1]))})"
             )
-        if c < 1:
-            raise DatasetError(f"{path}: PCD field {name!r} has COUNT {c}")
+        if not 1 <= c <= MAX_PCD_COUNT:
+            raise DatasetError(
+                f"{path}: PCD field {name!r} has COUNT {c} (expected 1..{MAX_PCD_COUNT})"
+            )
     n = _pcd_count(path, header)
     if "x" not in fields or "y" not in fields or "z" not in fields:
         raise DatasetError(f"{path}: PCD has no x, y, z fields (fields: {' '.join(fields)})")
@@ -314,8 +318,10 @@ def read_npy(path: Path) -> tuple[np.ndarray, np.ndarray]:
             read = fmt.read_array_header_1_0 if version == (1, 0) else fmt.read_array_header_2_0
             try:
                 shape, fortran, dtype = read(f)
-            except (ValueError, SyntaxError, TypeError) as exc:
-                raise DatasetError(f"{path}: corrupt .npy header ({one_line(exc)[:120]})") from None
+            except Exception as exc:  # noqa: BLE001 - numpy parses the header with ast / tokenize
+                raise DatasetError(
+                    f"{path}: corrupt .npy header ({type(exc).__name__}: {one_line(exc)[:100]})"
+                ) from None
             start = f.tell()
     except OSError as exc:
         raise DatasetError(f"{path}: cannot read: {exc.strerror or exc}") from None
