@@ -179,6 +179,11 @@ def test_resume_is_validated_before_lightning(finetune_run, tmp_path):
         fit_mos(cfg, train, val, run, resume=enc)
     with pytest.raises(CheckpointError, match="a pretrain checkpoint"):
         fit_mos(cfg, train, val, run, resume=_resumable_pretrain(tmp_path))
+    marker = tmp_path / "marker"
+    evil = crafted_checkpoint(tmp_path / "evil.ckpt", marker)
+    with pytest.raises(CheckpointError, match="refused"):
+        fit_mos(cfg, train, val, run, resume=evil)
+    assert not marker.exists()
 
 
 def _resumable_pretrain(tmp_path):

@@ -145,11 +145,12 @@ def config_message(exc: Exception) -> str:
     """One line from a pydantic validation error (``field: message; ...``) or any error."""
     errors = getattr(exc, "errors", None)
     if callable(errors):
-        return "; ".join(
-            f"{'.'.join(str(p) for p in e.get('loc', ())) or 'value'}: "
-            + str(e.get("msg", "")).removeprefix("Value error, ")
-            for e in errors()
-        )
+        parts = []
+        for e in errors():
+            loc = ".".join(str(p) for p in e.get("loc", ()))
+            msg = str(e.get("msg", "")).removeprefix("Value error, ")
+            parts.append(f"{loc}: {msg}" if loc else msg)
+        return "; ".join(parts)
     return one_line(str(exc))
 
 

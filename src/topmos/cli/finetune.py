@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
@@ -12,9 +13,17 @@ from topmos.config import PAPER_FRACTIONS, FinetuneConfig, build
 
 #: help of --threads (the measurement behind the default: docs/reliability.md)
 THREADS_HELP = (
-    "CPU threads for the network (default: 1, the fastest on a shared or loaded machine: "
-    "docs/reliability.md)"
+    "CPU threads for the network (default: the checkpoint's train.cpu_threads, else 1: the "
+    "robust choice on a loaded machine, docs/reliability.md)"
 )
+
+
+def _passive_openmp() -> None:
+    """OpenMP threads that sleep instead of spinning while they wait (unless the user chose):
+    beside other CPU load, 2 threads with OpenMP's default waiting were 9-16x slower than 1
+    thread, 2 passive ones within 1.6x of the best choice (docs/reliability.md). Only effective before torch is imported, which
+    the commands do after this."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @app.command("finetune")
@@ -126,6 +135,7 @@ def evaluate(
     threads: int | None = typer.Option(None, "--threads", min=1, help=THREADS_HELP),
 ) -> None:
     """Recall_obj, IoU_w/o and IoU of a fine-tuned checkpoint on a dataset split."""
+    _passive_openmp()
     from topmos.pipelines.evaluate import evaluate_checkpoint
 
     out_console = console()
@@ -177,6 +187,7 @@ def predict(
     model's crop or within its min_range). Two scans with the same name (x.bin and x.pcd) are
     refused: their masks would be the same file.
     """
+    _passive_openmp()
     from topmos.pipelines.evaluate import predict_folder
 
     out_console = console()

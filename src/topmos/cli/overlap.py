@@ -8,7 +8,7 @@ from typing import Any
 import typer
 from rich.table import Table
 
-from topmos.cli.app import app, console, reader_options, typed, usage
+from topmos.cli.app import app, config_message, console, reader_options, typed, usage
 from topmos.config import Box, PreprocessConfig, build
 
 _D = PreprocessConfig()  # the defaults shown in --help (the paper profile's)
@@ -33,7 +33,7 @@ def _crop(value: str) -> Box | None:
     try:
         return Box.parse(value)
     except ValueError as exc:
-        usage(f"--crop: {exc}")
+        usage(f"--crop: {config_message(exc)}")
 
 
 def _print_manifest(out: Any, manifest: dict[str, Any], title: str) -> None:

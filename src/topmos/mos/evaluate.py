@@ -34,8 +34,9 @@ class ScanWriter(Protocol):
 
 
 #: CPU threads of the network at inference (evaluate, predict) when neither ``--threads`` nor the
-#: checkpoint's ``train.cpu_threads`` says otherwise: one thread was the fastest and by far the
-#: most robust choice beside other CPU load in the measurement of docs/reliability.md
+#: checkpoint's ``train.cpu_threads`` says otherwise: beside other CPU load one thread was within
+#: 2x of the best choice whatever OMP_WAIT_POLICY says, while 2 threads with OpenMP's default
+#: waiting were 9-16x slower than 1 (benchmarks/threads.py, docs/reliability.md)
 DEFAULT_INFERENCE_THREADS = 1
 
 
