@@ -67,10 +67,8 @@ def tensors(obj: Any, prefix: str = "") -> dict[str, str]:
 
 
 def checkpoint_tensors(path: Path) -> dict[str, str]:
-    try:
-        obj = torch.load(path, map_location="cpu", weights_only=True)
-    except Exception:  # a Lightning checkpoint may hold plain objects: it is our own file
-        obj = torch.load(path, map_location="cpu", weights_only=False)
+    # every file topmos writes loads safely (docs/reliability.md); never unpickle code here either
+    obj = torch.load(path, map_location="cpu", weights_only=True)
     return tensors(obj)
 
 
