@@ -8,6 +8,7 @@ reader module imports optional heavy libraries, e.g. the nuScenes devkit, only w
 
 from __future__ import annotations
 
+import inspect
 from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
@@ -84,7 +85,15 @@ def open_dataset(path: Path | str, kind: str | None = None, **options: Any) -> D
         raise DatasetError(f"{root}: unknown dataset kind {kind!r}; known: {', '.join(READERS)}")
     if not root.is_dir():
         raise DatasetError(f"{root}: no such folder")
-    return READERS[kind].open(root, **options)
+    factory = READERS[kind].open
+    accepted = [n for n in inspect.signature(factory).parameters if n != "root"]
+    unknown = sorted(set(options) - set(accepted))
+    if unknown:
+        raise DatasetError(
+            f"{root}: unknown option(s) {', '.join(unknown)} for the {kind} reader; it takes "
+            f"{', '.join(accepted) or 'none'}"
+        )
+    return factory(root, **options)
 
 
 def open_sequences(path: Path | str, data: DataSettings) -> list[Sequence]:
