@@ -27,6 +27,6 @@ def test_two_process_cpu_ddp(tiny_dataset, tmp_path):
     assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
     # 6 keyframes over 2 ranks of batch 2: 2 steps per epoch (3 samples per rank, last batch of 1)
     assert "global batch 4" in proc.stdout and "2 optimiser steps per epoch" in proc.stdout
-    ck = torch.load(out / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(out / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
     assert ck["global_step"] == 4 and ck["epoch"] == 1
     assert torch.isfinite(torch.stack([v.float().sum() for v in ck["state_dict"].values()])).all()

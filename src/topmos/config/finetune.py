@@ -1,4 +1,5 @@
-"""Settings of a few-shot MOS fine-tuning run (paper Sec. 5 and appendix D).
+"""Settings of a few-shot fine-tuning run (paper Sec. 5 and appendix D): MOS or, with
+``task: semseg``, semantic segmentation (the paper's Table 3).
 
 Built by :func:`topmos.config.build` ``("finetune", profile, path, overrides)``, lowest priority
 first, from a **profile** (``topmos/config/profiles/finetune-<profile>.yaml``: ``paper`` or
@@ -18,6 +19,12 @@ iteration". Taken per optimiser step, 1e-4 * 0.99^k falls below 1e-8 after ~920 
 epoch), and training would stop moving long before convergence. Per epoch, 0.99^400 = 0.018 gives
 a conventional step decay over the paper's schedule. topmos therefore defaults to
 ``lr_decay_unit: epoch``; ``step`` reproduces the literal reading.
+
+Tasks: ``task`` (``mos``, the default, or ``semseg``) selects the head, the loss, the labels and
+the model-selection metrics (:data:`TASK_SELECTION_METRICS`); each profile's ``tasks:`` section
+holds what a task sets on top of the profile (``paper``: semantic segmentation trains for 300
+epochs at batch 4, appendix D). ``semseg`` configures the semantic head and the label space
+(``nuscenes16`` / ``kitti19``; None: the one the dataset's reader provides).
 """
 
 from __future__ import annotations
@@ -28,7 +35,7 @@ from pydantic import Field, field_validator
 
 from topmos.config.base import Config
 from topmos.config.data import AugmentSettings, DataSettings
-from topmos.config.model import EncoderConfig, MOSHeadConfig
+from topmos.config.model import EncoderConfig, MOSHeadConfig, SemsegHeadConfig
 from topmos.config.pretrain import Profile, TrainSettings
 from topmos.config.window import SampleWindow
 
@@ -36,6 +43,14 @@ from topmos.config.window import SampleWindow
 PAPER_FRACTIONS = (0.05, 0.1, 0.2, 0.5, 1.0)
 #: metrics used for checkpoint selection (a separate best checkpoint for each)
 SELECTION_METRICS = ("recall_obj", "iou_wo")
+Task = Literal["mos", "semseg"]
+#: the fine-tuning tasks and the validation metrics each selects checkpoints by
+TASK_SELECTION_METRICS: dict[str, tuple[str, ...]] = {
+    "mos": SELECTION_METRICS,
+    "semseg": ("miou",),
+}
+#: the semantic label spaces (topmos.data.label_spaces) a semseg run may name
+LabelSpaceName = Literal["nuscenes16", "kitti19"]
 
 
 class FewShotSettings(Config):
@@ -75,12 +90,25 @@ class LossSettings(Config):
     threshold: float = Field(0.5, gt=0.0, lt=1.0)  # predicted moving when sigmoid > threshold
 
 
+class SemsegSettings(Config):
+    """The semantic-segmentation task: its head and label space (``task: semseg`` only).
+
+    label_space: ``nuscenes16`` (the lidarseg challenge's 16 classes) or ``kitti19`` (the
+    semantic-kitti-api learning map); None takes the one the dataset's reader provides.
+    """
+
+    head: SemsegHeadConfig = SemsegHeadConfig()
+    label_space: LabelSpaceName | None = None
+
+
 class FinetuneConfig(Config):
     """Everything a fine-tuning run needs besides the data path and the init checkpoint."""
 
     profile: Profile = "paper"
+    task: Task = "mos"
     model: EncoderConfig = EncoderConfig()
-    head: MOSHeadConfig = MOSHeadConfig()
+    head: MOSHeadConfig = MOSHeadConfig()  # the MOS head (task: mos)
+    semseg: SemsegSettings = SemsegSettings()
     data: DataSettings = DataSettings(window=SampleWindow(n_past=0, n_future=0, full_window=False))
     fewshot: FewShotSettings = FewShotSettings()
     augment: AugmentSettings = AugmentSettings()
@@ -88,6 +116,11 @@ class FinetuneConfig(Config):
     loss: LossSettings = LossSettings()
     train: TrainSettings = TrainSettings(epochs=400, batch_size=4)
     val_every_n_epochs: int = Field(1, ge=1)
+
+    @property
+    def selection_metrics(self) -> tuple[str, ...]:
+        """The validation metrics of the task that select checkpoints (one best file each)."""
+        return TASK_SELECTION_METRICS[self.task]
 
     @field_validator("data")
     @classmethod

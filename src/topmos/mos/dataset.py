@@ -26,7 +26,7 @@ from topmos.config import DataSettings
 from topmos.data.objects import object_index_from_scan
 from topmos.data.readers import DatasetError
 from topmos.data.sample import KeyframeSamples, current_mask
-from topmos.data.scan import Sequence
+from topmos.data.scan import Scan, Sequence
 from topmos.geometry.augment import Augmentation, AugmentConfig
 from topmos.models.batch import collate_inputs
 
@@ -81,12 +81,7 @@ class MOSDataset(KeyframeSamples, Dataset):
         sample = self.builder(s)[k]
         cur = sample.current
         where = cur.name or f"{sample.sequence}[{k}]"
-        if cur.mos is None:
-            if self.require_labels:
-                raise DatasetError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
-            mos = np.full(len(cur), -1, np.int64)
-        else:
-            mos = cur.mos.astype(np.int64)
+        targets = self.targets(cur, where)
         points = sample.input_points
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, epoch, item])
@@ -96,7 +91,7 @@ class MOSDataset(KeyframeSamples, Dataset):
             "points": np.ascontiguousarray(points, dtype=np.float32),
             "time": np.asarray(sample.input_time, dtype=np.int64),
             "n_current": int(sample.n_current),
-            "targets": mos,
+            "targets": targets,
             "key": (sample.sequence, int(k)),
         }
         if self.evaluation:
@@ -113,10 +108,25 @@ class MOSDataset(KeyframeSamples, Dataset):
                 f"{n_current} current points (sample builder and evaluation disagree)"
             )
         info: dict[str, Any] = {"mask": mask, "name": scan.name or where, "num_points": len(scan)}
-        if scan.mos is not None:
-            obj, groups = object_index_from_scan(scan)
-            info.update(mos=scan.mos, ego_mask=scan.ego_mask, object_index=obj, groups=groups)
+        info.update(self.eval_labels(scan))
         return info
+
+    def targets(self, scan: Scan, where: str) -> np.ndarray:
+        """(N,) int64 training labels of the (cropped) current scan: MOS 0 / 1, -1 unknown.
+        Subclasses for other tasks (semantic segmentation) override this and :meth:`eval_labels`."""
+        if scan.mos is None:
+            if self.require_labels:
+                raise DatasetError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
+            return np.full(len(scan), -1, np.int64)
+        return scan.mos.astype(np.int64)
+
+    def eval_labels(self, scan: Scan) -> dict[str, Any]:
+        """The full-scan ground truth the metrics need: MOS labels, ego mask and objects (none
+        when the scan is unlabelled)."""
+        if scan.mos is None:
+            return {}
+        obj, groups = object_index_from_scan(scan)
+        return {"mos": scan.mos, "ego_mask": scan.ego_mask, "object_index": obj, "groups": groups}
 
 
 class MOSCollate:

@@ -9,7 +9,7 @@ validation uses the same :func:`update_metrics`.
 
 from __future__ import annotations
 
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any, Protocol
@@ -131,38 +131,65 @@ def evaluate_model(
     its full-scan int8 state (1 moving, 0 static, -1 not predicted). ``writer`` receives every
     scan's state. Labelled scans enter the metrics; unlabelled ones are only predicted.
     """
-    dev = torch.device(device)
     ds = MOSDataset(
         sequences, data, augment=None, keyframes=keyframes, evaluation=True, require_labels=False
     )
+    p = float(threshold)
+    logit = float(np.log(p / (1.0 - p)))
+    metrics = MOSMetrics()
+    kept: dict[tuple[str, int], np.ndarray] = {}
+
+    def score(batch: dict[str, Any], logits: Tensor) -> None:
+        for seq, idx, state in update_metrics(metrics, batch, logits, logit):
+            if writer is not None:
+                writer.write(seq, idx, state)
+            if keep is not None and (seq, idx) in keep:
+                kept[(seq, idx)] = state
+
+    run_network(net, ds, score, batch_size, num_workers, device, progress, description, console)
+    return metrics.compute(), kept, len(ds)
+
+
+def run_network(
+    net: torch.nn.Module,
+    dataset: MOSDataset,
+    on_batch: Callable[[dict[str, Any], Tensor], None],
+    batch_size: int = 1,
+    num_workers: int = 0,
+    device: torch.device | str = "cpu",
+    progress: bool = True,
+    description: str = "evaluate",
+    console: Any = None,
+) -> None:
+    """Call ``on_batch(batch, logits)`` for every batch of an evaluation dataset, in order.
+
+    The network runs under inference mode on ``device``, in eval mode meanwhile (its training flag
+    is restored afterwards, also when ``on_batch`` raises); ``on_batch`` runs outside inference
+    mode, so an error there leaves no mode behind.
+    """
+    dev = torch.device(device)
     loader = DataLoader(
-        ds,
+        dataset,
         batch_size=batch_size,
         shuffle=False,
         collate_fn=MOSCollate(),
         num_workers=num_workers,
         pin_memory=dev.type == "cuda",
     )
-    p = float(threshold)
-    logit = float(np.log(p / (1.0 - p)))
-    metrics = MOSMetrics()
-    kept: dict[tuple[str, int], np.ndarray] = {}
     was_training = net.training
     net.eval()
     net.to(dev)
-    with torch.inference_mode(), Progress(description, len(ds), progress, console) as bar:
-        for batch in loader:
-            logits = net(
-                batch["points"].to(dev),
-                batch["time_index"].to(dev),
-                batch["batch_index"].to(dev),
-                batch["current_index"].to(dev),
-            )
-            for seq, idx, state in update_metrics(metrics, batch, logits, logit):
-                if writer is not None:
-                    writer.write(seq, idx, state)
-                if keep is not None and (seq, idx) in keep:
-                    kept[(seq, idx)] = state
-            bar.advance(len(batch["keys"]))
-    net.train(was_training)
-    return metrics.compute(), kept, len(ds)
+    try:
+        with Progress(description, len(dataset), progress, console) as bar:
+            for batch in loader:
+                with torch.inference_mode():
+                    logits = net(
+                        batch["points"].to(dev),
+                        batch["time_index"].to(dev),
+                        batch["batch_index"].to(dev),
+                        batch["current_index"].to(dev),
+                    )
+                on_batch(batch, logits)
+                bar.advance(len(batch["keys"]))
+    finally:
+        net.train(was_training)

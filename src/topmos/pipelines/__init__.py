@@ -10,5 +10,7 @@ own) and paths, and returning a result object:
 * :mod:`~topmos.pipelines.pretrain`: one pre-training run (any method);
 * :mod:`~topmos.pipelines.finetune`: few-shot MOS fine-tuning and the test of its checkpoints;
 * :mod:`~topmos.pipelines.evaluate`: evaluating a checkpoint, predicting masks for own scans;
+* :mod:`~topmos.pipelines.poses`: KISS-ICP poses for folders of own scans (``topmos poses``);
+* :mod:`~topmos.pipelines.view`: a 3D Rerun recording of a sequence (``topmos view``);
 * :mod:`~topmos.pipelines.demo`: all of the above on a small synthetic world.
 """

@@ -1,8 +1,9 @@
-"""Simulate a synthetic LiDAR dataset and write it in the SemanticKITTI or nuScenes layout.
+"""Simulate a synthetic LiDAR dataset and write it in the SemanticKITTI, nuScenes or custom layout.
 
 Sequence ``i`` is simulated with seed :func:`~topmos.data.simulator.sequence_seed` ``(seed, i)``,
-the one rule of ``topmos simulate`` and ``topmos demo``. The KITTI layout stores keyframes only,
-so only those are ray-cast for it; the nuScenes layout stores every sweep unless
+the one rule of ``topmos simulate`` and ``topmos demo``, whatever the layout. The KITTI layout
+stores keyframes only, so only those are ray-cast for it; the nuScenes layout and the custom one (a
+plain folder of scans per sequence, :mod:`topmos.data.writers.custom`) store every sweep unless
 ``keyframes_only``.
 """
 
@@ -13,12 +14,13 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import Field, field_validator
+from pydantic import Field, field_validator, model_validator
 
 from topmos.config import Config
 from topmos.data.scan import Scan, Sequence
 from topmos.data.sensors import SENSOR_PRESETS, get_sensor
 from topmos.data.simulator import WorldConfig, sequence_seed, simulate_sequence
+from topmos.data.writers.custom import write_custom_sequence
 from topmos.data.writers.kitti import write_kitti_sequence
 from topmos.data.writers.nuscenes import write_nuscenes
 from topmos.io import Progress, ProgressArg, atomic_write
@@ -33,12 +35,15 @@ class SimulateConfig(Config):
     sequences: int = Field(1, ge=1)
     scans: int = Field(10, ge=1)  # keyframes per sequence (nuScenes: 10 sweeps each)
     seed: int = Field(0, ge=0)  # sequence i uses sequence_seed(seed, i)
-    format: Literal["kitti", "nuscenes"] = "kitti"
+    format: Literal["kitti", "nuscenes", "custom"] = "kitti"
     keyframes_only: bool = False  # ray-cast only the keyframes (always so for kitti)
     world: WorldConfig = WorldConfig()
     names: list[str] | None = None  # sequence names (default sim-00, sim-01, ...)
     version: str = "v1.0-mini"  # nuScenes layout: the table version
     splits: dict[str, list[str]] | None = None  # nuScenes layout: written as splits.json
+    #: custom layout: write poses.txt; False puts the true poses in poses_gt.txt instead (to try
+    #: `topmos poses` / `predict --poses kiss-icp` and score the estimate)
+    poses: bool = True
 
     @field_validator("preset")
     @classmethod
@@ -46,6 +51,12 @@ class SimulateConfig(Config):
         if v not in SENSOR_PRESETS:
             raise ValueError(f"unknown preset {v!r}; choose one of: {', '.join(SENSOR_PRESETS)}")
         return v
+
+    @model_validator(mode="after")
+    def _poses_only_custom(self) -> SimulateConfig:
+        if not self.poses and self.format != "custom":
+            raise ValueError("poses=False (--no-poses) is for the custom format")
+        return self
 
     def sequence_names(self) -> list[str]:
         names = self.names or [f"sim-{i:02d}" for i in range(self.sequences)]
@@ -105,6 +116,10 @@ def simulate_dataset(
             if config.format == "kitti":
                 bar.update(description=f"writing sequence {i:02d}")
                 write_kitti_sequence(seq, out, i)
+                bar.update(description="simulating scans")
+            elif config.format == "custom":
+                bar.update(description=f"writing sequence {name}")
+                write_custom_sequence(seq, out, poses=config.poses)
                 bar.update(description="simulating scans")
             else:
                 seqs.append(seq)
