@@ -30,6 +30,13 @@ def test_finetune_print_config_applies_fraction_and_seed(tmp_path):
     assert cfg["train"]["seed"] == 7 and cfg["optim"]["lr_decay_unit"] == "step"
     bad = runner.invoke(app, ["finetune", str(tmp_path), "--out", "x", "--fraction", "1.5"])
     assert bad.exit_code != 0 and "fraction" in bad.output
+    kitti = runner.invoke(
+        app, ["finetune", str(tmp_path), "--out", "x", "--profile", "kitti", "--print-config"]
+    )
+    assert kitti.exit_code == 0, kitti.output
+    k = yaml.safe_load(kitti.output)
+    assert k["data"]["window"]["stride"] == 5 and k["fewshot"]["unit"] == "scan"
+    assert (k["train"]["epochs"], k["train"]["batch_size"]) == (300, 2)
 
 
 def test_evaluate_and_predict_commands(tmp_path):
@@ -74,7 +81,7 @@ def test_finetune_task_option_picks_the_task_and_its_profile_section(tmp_path):
     assert res.exit_code == 0, res.output
     cfg = yaml.safe_load(res.output)
     assert cfg["task"] == "semseg" and cfg["train"]["epochs"] == 300  # appendix D
-    assert cfg["semseg"] == {"head": {"hidden": [64], "norm": None, "dropout": 0.0},
+    assert cfg["semseg"] == {"head": {"on": "features", "hidden": [64], "norm": None, "dropout": 0.0},
                              "label_space": None}  # fmt: skip
     mos = yaml.safe_load(
         runner.invoke(app, ["finetune", str(tmp_path), "--out", "r", "--print-config"]).output

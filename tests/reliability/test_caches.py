@@ -23,7 +23,9 @@ from topmos.training.module import PretrainModule
 
 runner = CliRunner()
 SETTINGS = PreprocessConfig(
-    window=SampleWindow(n_past=N_PAST, n_future=N_FUTURE, n_input=N_INPUT, crop=CROP)
+    window=SampleWindow(
+        n_past=N_PAST, n_future=N_FUTURE, n_input=N_INPUT, crop=CROP, ego_box="auto"
+    )
 )
 #: the keyframes of the tiny set (10 scans, 2 past + 2 future, 2 input scans): 2..7
 KEYFRAMES = list(range(2, 8))

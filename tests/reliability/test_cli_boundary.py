@@ -28,7 +28,9 @@ def test_messages_stay_one_line_on_a_narrow_terminal(tmp_path):
     write_kitti_sequence(tiny_sequence(n=6), data, 0)
     from topmos.config import PreprocessConfig, SampleWindow
 
-    cfg = PreprocessConfig(window=SampleWindow(n_past=1, n_future=1, n_input=1, crop=None))
+    cfg = PreprocessConfig(
+        window=SampleWindow(n_past=1, n_future=1, n_input=1, crop=None, ego_box="auto")
+    )
     preprocess(open_dataset(data).sequences(), cache, cfg, progress=False)
     narrow = {"COLUMNS": "40", "LINES": "20"}
     r = runner.invoke(app, ["preprocess", "--verify", str(cache), str(data)], env=narrow)
@@ -48,6 +50,32 @@ def test_messages_stay_one_line_on_a_narrow_terminal(tmp_path):
         app, ["preprocess", str(data), "--out", str(cache), "--crop", "1,2"], env=narrow
     )
     assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+
+
+@pytest.mark.parametrize(
+    "args",
+    [
+        ["preprocess", "{deep}", "--out", "{deep}/cache", "--workers", "0"],
+        ["evaluate", "{deep}/model.ckpt", "{deep}", "--threads", "0"],
+        ["predict", "{deep}/model.ckpt"],
+        ["preprocess", "{deep}", "--no-such-option", "{deep}"],
+    ],
+)
+def test_usage_errors_of_click_are_one_line(tmp_path, args):
+    """Click's own errors (an option out of range, a missing argument, an unknown option) are one
+    ``error:`` line, not typer's boxed panel that wraps at the terminal width (40 columns here)."""
+    deep = _long(tmp_path)
+    r = runner.invoke(app, [a.format(deep=deep) for a in args], env={"COLUMNS": "40"})
+    assert r.exit_code == 2, r.output
+    lines = r.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("error: "), r.output
+    assert f"(see 'topmos {args[0]} --help')" in lines[0]
+    assert ("--workers" in lines[0]) == ("--workers" in args)
+
+
+def test_no_arguments_still_show_the_help_page():
+    r = runner.invoke(app, [])
+    assert r.exit_code == 2 and "Usage: topmos" in r.output and "preprocess" in r.output
 
 
 def test_warnings_are_one_line(tmp_path):

@@ -9,18 +9,22 @@ that a user error (:class:`topmos.errors.UserError`: ``ConfigError``, ``DatasetE
 prints ONE line ``error: <message naming the file>`` on stderr and exits with code 1; anything
 else is a bug and shows its traceback. Messages are written with plain ``typer.echo`` (never
 through rich, which would wrap a long path over several lines), and status lines use
-:func:`console` (a rich console that does not wrap text either).
+:func:`console` (a rich console that does not wrap text either). Click's own usage errors (a
+missing argument, an option out of range) are one ``error:`` line too (:class:`OneLineErrors`),
+not typer's boxed panel that wraps at the terminal width.
 """
 
 from __future__ import annotations
 
 import functools
+import sys
 import warnings
 from collections.abc import Callable, Iterator
 from contextlib import contextmanager
 from typing import Any, NoReturn
 
 import typer
+import typer.core
 import yaml
 
 from topmos.errors import UserError, one_line
@@ -102,8 +106,43 @@ class TopmosTyper(typer.Typer):
         return decorate
 
 
+class OneLineErrors(typer.core.TyperGroup):
+    """The root command group: a usage error of click (missing argument, bad option value) is
+    printed as ``error: <message> (see 'topmos CMD --help')``, one line on stderr, exit code 2;
+    help pages keep typer's rich layout."""
+
+    def main(  # type: ignore[override]
+        self,
+        args: Any = None,
+        prog_name: str | None = None,
+        complete_var: str | None = None,
+        standalone_mode: bool = True,
+        **extra: Any,
+    ) -> Any:
+        if not standalone_mode:
+            return super().main(args, prog_name, complete_var, standalone_mode, **extra)
+        try:
+            code = super().main(args, prog_name, complete_var, standalone_mode=False, **extra)
+        except typer.TyperException as exc:  # click's exceptions (typer's copy of click)
+            code = getattr(exc, "exit_code", 1)
+            if type(exc).__name__ == "NoArgsIsHelpError":  # (typer printed the help page)
+                if not (typer.core.HAS_RICH and self.rich_markup_mode is not None):
+                    exc.show()  # type: ignore[attr-defined]
+                sys.exit(code)
+            ctx = getattr(exc, "ctx", None)
+            hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+            typer.echo(f"error: {one_line(exc.format_message())}{hint}", err=True)  # type: ignore[attr-defined]
+            sys.exit(code)
+        except typer.Abort:
+            typer.echo("Aborted!", err=True)
+            sys.exit(1)
+        # not standalone, typer returns the command's value or the code of its typer.Exit
+        sys.exit(code if isinstance(code, int) else 0)
+
+
 app = TopmosTyper(
     name="topmos",
+    cls=OneLineErrors,
     help=(
         "TOP: temporal overlapping prediction for LiDAR moving object segmentation.\n\n"
         "simulate -> preprocess -> pretrain -> finetune -> evaluate; `topmos demo` runs all of it."

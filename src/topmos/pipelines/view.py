@@ -13,8 +13,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
-from topmos.io import Progress, ProgressArg
+from topmos.io import Progress, ProgressArg, check_output_file
 from topmos.viz.viewer import (
     RecordingResult,
     display_available,
@@ -57,8 +58,8 @@ def record_sequence(
     out: the ``.rrd`` file (default ``./<sequence>.rrd``). predictions: a folder of prediction
     files (default: ``<scan folder>/predictions`` when present). overlap: an overlap cache.
     every / max_scans: every k-th scan, at most this many. spawn: start the viewer (None: when a
-    display exists). Raises ValueError (DatasetError, CacheError), FileNotFoundError or
-    MissingExtraError, each one line.
+    display exists). Raises user errors (:class:`~topmos.errors.UserError`: DatasetError,
+    CacheError, OutputPathError, MissingExtraError) or FileNotFoundError, each one line.
     """
     ds = open_dataset(data, kind, **(options or {}))
     if sequence is not None:
@@ -66,10 +67,10 @@ def record_sequence(
     else:
         names = ds.sequence_names()
         if not names:
-            raise ValueError(f"{data}: no sequences")
+            raise DatasetError(f"{data}: no sequences")
         seq = ds.sequence(names[0])
     name = str(seq.name)
-    path = Path(out) if out is not None else Path(f"{name}.rrd")
+    path = check_output_file(out if out is not None else Path(f"{name}.rrd"), "recording file")
     frames = sequence_frames(seq, predictions, overlap, every=every, max_scans=max_scans)
     total = len(frame_indices(len(seq), every, max_scans))
     with Progress(f"logging {name}", total, progress, console) as bar:

@@ -40,6 +40,7 @@ from topmos.data.classes import CLASS_NAMES, MOS_MOVING, MOS_UNKNOWN
 from topmos.data.overlap.cache import OverlapCache
 from topmos.data.sample import SampleBuilder
 from topmos.data.scan import Boxes, Sequence
+from topmos.errors import UserError
 from topmos.evaluation.metrics import point_outcomes
 from topmos.evaluation.predictions import read_prediction
 from topmos.extras import require
@@ -427,7 +428,7 @@ def read_recording(path: Path | str, class_ids: bool = False) -> RecordingSummar
         stores = reader.recordings()
         store = reader.store()
     except (ValueError, OSError, RuntimeError) as exc:
-        raise ValueError(f"{path}: not a readable Rerun recording ({exc})") from exc
+        raise UserError(f"{path}: not a readable Rerun recording ({exc})") from exc
     app = stores[0].application_id if stores else ""
     out = RecordingSummary(path, app)
     for chunk in store.stream():

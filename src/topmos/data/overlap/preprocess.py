@@ -43,7 +43,7 @@ from topmos.data.overlap.format import (
     write_manifest,
 )
 from topmos.data.overlap.workers import die_with_parent
-from topmos.data.sample import SampleBuilder
+from topmos.data.sample import SampleBuilder, resolve_window
 from topmos.data.scan import Sequence
 from topmos.geometry.overlap import LABEL_NAMES
 from topmos.io import Progress, ProgressArg, atomic_write, check_output_dir, remove_stale_temps
@@ -209,6 +209,8 @@ def preprocess(
     """
     t0 = time.perf_counter()
     config = config or PreprocessConfig()
+    # the cache records the ego box actually used ("auto": the sequences' own)
+    config = config.model_copy(update={"window": resolve_window(config.window, list(sequences))})
     out = check_output_dir(out, "cache folder")
     if num_shards < 1 or not 0 <= shard < num_shards:
         raise ValueError(f"shard {shard} of {num_shards}: need num_shards >= 1, 0 <= shard < K")
