@@ -21,8 +21,8 @@ THREADS_HELP = (
 def _passive_openmp() -> None:
     """OpenMP threads that sleep instead of spinning while they wait (unless the user chose):
     beside other CPU load, 2 threads with OpenMP's default waiting were 9-16x slower than 1
-    thread, 2 passive ones within 1.6x of the best choice (docs/reliability.md). Only effective before torch is imported, which
-    the commands do after this."""
+    thread, 2 passive ones within 1.6x of the best choice (docs/reliability.md). Only effective
+    before torch is imported, which the commands do after this."""
     os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
