@@ -273,3 +273,34 @@ def test_predict_refuses_duplicate_stems_and_counts_what_it_wrote(tmp_path, mos_
     assert f"wrote {len(written)} masks" in r.output and len(written) == 3
     assert "(1 CPU threads)" in r.output
     assert torch.get_num_threads() == 1  # restored (the test fixture's value)
+
+
+# --- your own recordings: poses and view go through the same boundary -----------------------------
+
+
+def test_poses_and_view_errors_are_one_line(tmp_path):
+    from tests.helpers.extras import needs_rerun
+
+    scans = write_scan_folder(tmp_path / "scans", n=3)
+    # an unknown preset: a ConfigError naming the choices
+    line = error_line(runner.invoke(app, ["poses", str(scans), "--preset", "nosuch"]))
+    assert "unknown sensor preset 'nosuch'" in line and "kitti" in line
+    # poses.txt exists: nothing overwritten without --force (checked before any odometry)
+    before = (scans / "poses.txt").read_bytes()
+    line = error_line(runner.invoke(app, ["poses", str(scans)]))
+    assert f"{scans / 'poses.txt'} exists; pass --force" in line
+    assert (scans / "poses.txt").read_bytes() == before
+    if needs_rerun.args[0]:  # the viewer extra is missing: view says so in one line
+        line = error_line(runner.invoke(app, ["view", str(scans), "--no-spawn"]))
+        assert "topmos[viewer]" in line
+        return
+    # a folder where the recording file goes
+    rrd = tmp_path / "out.rrd"
+    rrd.mkdir()
+    line = error_line(runner.invoke(app, ["view", str(scans), "--out", str(rrd), "--no-spawn"]))
+    assert f"{rrd}: is a folder" in line and not list(rrd.iterdir())
+    # a scan folder without any sequence
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    line = error_line(runner.invoke(app, ["view", str(empty), "--no-spawn"]))
+    assert str(empty) in line
