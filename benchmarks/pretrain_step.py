@@ -90,12 +90,16 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
         if k > 0:  # the first step is warm-up (allocator, lazy imports)
             times.append(time.perf_counter() - t)
         losses.append(float(loss.detach()))
-    # the method's own part: decoder + loss + backward on fixed encoder features
+    # the method's own part: decoder + loss + backward on fixed encoder features (the current
+    # points' or, for the dense baselines, the voxels of every time slice)
     with torch.no_grad():
-        feats = module.current_features(batch)
+        feats = module.task_features(batch)
     task_times = []
     for k in range(args.steps + 1):
-        f = feats.clone().requires_grad_(True)
+        if isinstance(feats, torch.Tensor):
+            f = feats.clone().requires_grad_(True)
+        else:
+            f = feats.with_features(feats.features.clone().requires_grad_(True))
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t = time.perf_counter()

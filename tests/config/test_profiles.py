@@ -96,3 +96,15 @@ def test_bad_settings_name_the_problem(tmp_path):
     f.write_text("profile: cpu-small\n")
     with pytest.raises(ConfigError, match="x.yaml.*profile"):
         build("finetune", "paper", f)
+
+
+@pytest.mark.parametrize("method", ["occ4d", "uno"])
+def test_dense_baselines_get_one_neck_slice_per_input_scan(method):
+    for n_input in (6, 2):
+        cfg = build(
+            "pretrain", "paper", overrides=[("method", method), ("data.window.n_input", n_input)]
+        )
+        assert pretext_settings(cfg).time_slices == n_input
+    cfg = build("pretrain", "paper", overrides=[("method", method), "pretext.time_slices=3"])
+    with pytest.raises(ConfigError, match="time_slices=3 is less than data.window.n_input=6"):
+        pretext_settings(cfg)

@@ -61,3 +61,29 @@ def make_sample(n_future: int = 3, n_az: int = 60, n_el: int = 6) -> Sample4D:
         input_time=np.concatenate([np.zeros(len(pts)), -np.ones(len(past))]).astype(np.int16),
         adjacent=adjacent,
     )
+
+
+def input_voxels(samples_augs, dim: int, seed: int = 0, voxel_size: float = 0.25):
+    """A :class:`~topmos.models.bev.VoxelFeatures` batch for the dense baselines' necks: the
+    augmented input points of ``samples_augs`` ((Sample4D, Augmentation) pairs) voxelized as the
+    encoder does, with random (dim,) features standing in for the encoder's (a leaf tensor that
+    requires grad)."""
+    import torch
+
+    from topmos.models.bev import VoxelFeatures
+    from topmos.models.voxelize import voxelize
+
+    pts, time, batch = [], [], []
+    for b, (sample, aug) in enumerate(samples_augs):
+        pts.append(aug.positions(sample.input_points.astype(np.float64)).astype(np.float32))
+        time.append(sample.input_time.astype(np.int64))
+        batch.append(np.full(len(sample.input_points), b))
+    vox = voxelize(
+        torch.from_numpy(np.concatenate(pts)),
+        torch.from_numpy(np.concatenate(time)),
+        torch.from_numpy(np.concatenate(batch)),
+        voxel_size=voxel_size,
+    )
+    g = torch.Generator().manual_seed(seed)
+    feats = torch.randn(vox.num_voxels, dim, generator=g).requires_grad_(True)
+    return VoxelFeatures.from_voxels(vox, feats, voxel_size)

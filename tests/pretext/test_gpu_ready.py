@@ -8,6 +8,9 @@
 * Under (CPU bf16) autocast the metric coordinates reach the BEV splat, the bilinear reads and
   the positional encodings in float32 (the float32 accumulation of the splat and reads is tested
   in ``tests/models/test_bev.py``).
+
+4DOcc and UnO take the encoder's voxel features of all time slices (``encoder_output =
+"voxels"``); the cases give them the sample's voxelized input with random features.
 """
 
 from __future__ import annotations
@@ -18,9 +21,10 @@ import torch
 
 import topmos.models.bev as bev_mod
 import topmos.pretext.uno as uno_mod
-from tests.helpers.baseline_scene import make_sample
+from tests.helpers.baseline_scene import input_voxels, make_sample
 from topmos.geometry.augment import Augmentation, AugmentConfig
 from topmos.pretext.also import AlsoConfig, AlsoTask
+from topmos.pretext.base import feature_tensor
 from topmos.pretext.occ4d import Occ4DConfig, Occ4DTask
 from topmos.pretext.top import TOPConfig, TOPTask
 from topmos.pretext.uno import UnoConfig, UnoTask
@@ -47,18 +51,28 @@ def _top_batch(n: int, k: int, r: int) -> dict[str, torch.Tensor]:
 
 
 def _cases():
-    """(name, task, features (N, D), normal batch, empty batch) per method."""
+    """(name, task, features maker, normal batch, empty batch) per method."""
     torch.manual_seed(0)
     sample = make_sample(n_future=2)
     n = len(sample.current)
     rng = np.random.default_rng(0)
     out = []
 
+    def points(dtype=torch.float32):
+        return torch.randn(n, D).to(dtype).requires_grad_(True)
+
+    def voxels(aug):
+        def make(dtype=torch.float32):
+            v = input_voxels([(sample, aug)], D)
+            return v.with_features(v.features.detach().to(dtype).requires_grad_(True))
+
+        return make
+
     top = TOPTask(D, TOPConfig(decoder_hidden=[16]))
-    out.append(("top", top, n, _top_batch(n, 40, 60), _top_batch(n, 0, 0)))
+    out.append(("top", top, points, _top_batch(n, 40, 60), _top_batch(n, 0, 0)))
 
     for cfg in (
-        AlsoConfig(n_queries=60, hidden=16),
+        AlsoConfig(n_queries=60, hidden=16, intensity_weight=0.0),
         AlsoConfig(n_queries=60, intensity_weight=1.0),
     ):
         also = AlsoTask(D, cfg)
@@ -68,27 +82,32 @@ def _cases():
             if key in empty:
                 empty[key] = empty[key][:0]
         name = "also+intensity" if cfg.intensity_weight else "also"
-        out.append((name, also, n, also.collate([t], [n]), also.collate([empty], [n])))
+        out.append((name, also, points, also.collate([t], [n]), also.collate([empty], [n])))
 
     occ = Occ4DTask(D, Occ4DConfig(area=AREA, cell=1.0, n_future=2, rays_per_sweep=30))
     t = occ.make_targets(sample, _aug(2), rng)
     empty = dict(t, ray_end=t["ray_origin"].copy())  # zero-length rays: none is valid
-    out.append(("occ4d", occ, n, occ.collate([t], [n]), occ.collate([empty], [n])))
+    out.append(("occ4d", occ, voxels(_aug(2)), occ.collate([t], [n]), occ.collate([empty], [n])))
 
     uno_cfg = UnoConfig(area=AREA, bev_cell=1.0, n_future=2, rays_per_sweep=20, bev_channels=8)
     uno = UnoTask(D, uno_cfg.model_copy(update={"neck_layers": 2, "pos_dim": 16}))
     t = uno.make_targets(sample, _aug(3), rng)
     empty = dict(t, query=t["query"][:0], label=t["label"][:0], step=t["step"][:0])
-    out.append(("uno", uno, n, uno.collate([t], [n]), uno.collate([empty], [n])))
+    out.append(("uno", uno, voxels(_aug(3)), uno.collate([t], [n]), uno.collate([empty], [n])))
     return out
 
 
 CASES = _cases()
 
 
-@pytest.mark.parametrize(("name", "task", "n", "batch", "empty"), CASES, ids=[c[0] for c in CASES])
-def test_same_metric_names_and_devices_for_normal_and_empty_batches(name, task, n, batch, empty):
-    feats = torch.randn(n, D, requires_grad=True)
+@pytest.mark.parametrize(
+    ("name", "task", "features", "batch", "empty"), CASES, ids=[c[0] for c in CASES]
+)
+def test_same_metric_names_and_devices_for_normal_and_empty_batches(
+    name, task, features, batch, empty
+):
+    feats = features()
+    device = feature_tensor(feats).device
     results = {}
     for kind, b in (("normal", batch), ("empty", empty)):
         task.zero_grad()
@@ -96,9 +115,9 @@ def test_same_metric_names_and_devices_for_normal_and_empty_batches(name, task, 
             loss, logs = task.loss(feats, b)
         assert set(logs) == set(task.log_keys()), (kind, sorted(logs))
         for key, v in logs.items():
-            assert v.device == feats.device and v.dtype == torch.float32 and v.dim() == 0, key
+            assert v.device == device and v.dtype == torch.float32 and v.dim() == 0, key
             assert not v.requires_grad, key
-        assert loss.device == feats.device and loss.dim() == 0 and torch.isfinite(loss)
+        assert loss.device == device and loss.dim() == 0 and torch.isfinite(loss)
         loss.backward()
         # every parameter gets a gradient, also from an empty batch (DDP needs all of them)
         missing = [k for k, p in task.named_parameters() if p.grad is None]
@@ -114,7 +133,19 @@ def test_log_keys_follow_the_settings():
     assert "overlap/acc_unknown" in TOPTask(D, TOPConfig()).log_keys()
     assert "recon/acc_unknown" not in TOPTask(D, TOPConfig()).log_keys()
     assert "intensity_l1" in AlsoTask(D, AlsoConfig(intensity_weight=0.5)).log_keys()
-    assert "intensity_l1" not in AlsoTask(D, AlsoConfig()).log_keys()
+    assert "intensity_l1" in AlsoTask(D, AlsoConfig()).log_keys()  # the authors' default
+    assert "intensity_l1" not in AlsoTask(D, AlsoConfig(intensity_weight=0.0)).log_keys()
+
+
+def _record_splat_positions(monkeypatch, seen):
+    """The dtype of the voxel centres the BEV splat bins (its features are bf16 here)."""
+    orig = bev_mod.TimeSliceSplat.forward
+
+    def spy(self, vox):
+        seen.append(("splat", vox.xyz.dtype))
+        return orig(self, vox)
+
+    monkeypatch.setattr(bev_mod.TimeSliceSplat, "forward", spy)
 
 
 def _record(monkeypatch, module, name, seen, arg_index):
@@ -130,15 +161,15 @@ def _record(monkeypatch, module, name, seen, arg_index):
 def test_coordinates_stay_float32_under_autocast(monkeypatch):
     """bf16 autocast on CPU stands in for CUDA fp16: features arrive in half precision."""
     seen: list[tuple[str, torch.dtype]] = []
-    _record(monkeypatch, bev_mod, "splat_bev", seen, 1)  # xy
+    _record_splat_positions(monkeypatch, seen)
     _record(monkeypatch, uno_mod, "bilinear_lookup", seen, 1)  # xy
     _record(monkeypatch, uno_mod, "positional_encoding_4d", seen, 0)  # xyzt
     for name in ("occ4d", "uno"):
-        _, task, n, batch, _ = next(c for c in CASES if c[0] == name)
-        feats = torch.randn(n, D).to(torch.bfloat16)
+        _, task, features, batch, _ = next(c for c in CASES if c[0] == name)
+        feats = features(torch.bfloat16)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             loss, logs = task.loss(feats, batch)
         assert torch.isfinite(loss) and logs["loss"].dtype == torch.float32
     names = {s[0] for s in seen}
-    assert names == {"splat_bev", "bilinear_lookup", "positional_encoding_4d"}
+    assert names == {"splat", "bilinear_lookup", "positional_encoding_4d"}
     assert all(dt == torch.float32 for _, dt in seen), seen

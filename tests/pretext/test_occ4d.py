@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.helpers.baseline_scene import make_sample
+from tests.helpers.baseline_scene import input_voxels, make_sample
 from topmos.geometry.augment import Augmentation, AugmentConfig
 from topmos.models.render import render_depth
 from topmos.pretext.occ4d import Occ4DConfig, Occ4DTask
@@ -48,7 +48,7 @@ def test_rays_are_augmented_future_returns():
         fut = aug.positions(adj.points.astype(np.float64))
         d = np.linalg.norm(t["ray_end"][m][:, None] - fut[None], axis=2).min(1)
         assert d.max() < 1e-4
-    np.testing.assert_allclose(t["points"], aug.positions(sample.current.points), atol=1e-5)
+    assert set(t) == {"ray_origin", "ray_end", "ray_step"}  # the neck reads the encoder's voxels
 
 
 def test_oracle_density_renders_the_true_depth_under_augmentation():
@@ -91,14 +91,16 @@ def test_collate_and_decoder_learns():
     task = Occ4DTask(16, CFG)
     rng = np.random.default_rng(0)
     n = len(sample.current)
-    targets = [task.make_targets(sample, _aug(s), rng) for s in (1, 2)]
+    augs = [_aug(s) for s in (1, 2)]
+    targets = [task.make_targets(sample, a, rng) for a in augs]
     batch = task.collate(targets, [n, n])
     assert batch["ray_batch"].tolist() == [0] * len(targets[0]["ray_end"]) + [1] * len(
         targets[1]["ray_end"]
     )
-    sigma = task.density(torch.randn(2 * n, 16), batch)
+    feats = input_voxels([(sample, a) for a in augs], 16)
+    sigma = task.density(feats, batch)
     assert sigma.shape == (2, 3, *CFG.grid().shape_zyx) and bool((sigma >= 0).all())
-    feats = torch.randn(2 * n, 16)
+    feats = feats.with_features(feats.features.detach())
     opt = torch.optim.Adam(task.parameters(), lr=3e-3)
     losses = []
     for _ in range(30):
@@ -109,8 +111,8 @@ def test_collate_and_decoder_learns():
         losses.append(loss.item())
     assert np.mean(losses[-3:]) < 0.7 * losses[0]
     assert set(logs) >= {"l1", "abs_rel", "valid_rays"}
-    with pytest.raises(ValueError, match="points"):
-        task.collate(targets, [n, n + 1])
+    with pytest.raises(ValueError, match="samples of features"):
+        task.loss(input_voxels([(sample, augs[0])], 16), batch)
 
 
 def test_no_future_is_a_clear_error():

@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 import torch
 
-from tests.helpers.baseline_scene import ego_origin, make_sample
+from tests.helpers.baseline_scene import ego_origin, input_voxels, make_sample
 from topmos.geometry.augment import Augmentation, AugmentConfig
 from topmos.pretext.registry import get_pretext
 from topmos.pretext.uno import UnoConfig, UnoTask
@@ -76,10 +76,12 @@ def test_decoder_learns_on_fixed_features():
     task = UnoTask(16, CFG)
     rng = np.random.default_rng(0)
     n = len(sample.current)
-    targets = [task.make_targets(sample, _aug(s), rng) for s in (1, 2)]
+    augs = [_aug(s) for s in (1, 2)]
+    targets = [task.make_targets(sample, a, rng) for a in augs]
     batch = task.collate(targets, [n, n])
     assert batch["query_batch"].bincount().tolist() == [len(t["query"]) for t in targets]
-    feats = torch.randn(2 * n, 16)
+    feats = input_voxels([(sample, a) for a in augs], 16)
+    feats = feats.with_features(feats.features.detach())
     opt = torch.optim.Adam(task.parameters(), lr=1e-2)
     losses = []
     for _ in range(40):
@@ -99,12 +101,13 @@ def test_second_lookup_moves_with_learned_offsets():
     sample = make_sample(n_future=1)
     n = len(sample.current)
     batch = task.collate([task.make_targets(sample, _aug(), np.random.default_rng(0))], [n])
-    loss, _ = task.loss(torch.randn(n, 16), batch)
+    feats = input_voxels([(sample, _aug())], 16)
+    loss, _ = task.loss(feats, batch)
     loss.backward()
     assert task.decoder.off_out.weight.grad.abs().sum() > 0
     no_off = UnoTask(16, CFG.model_copy(update={"n_offsets": 0}))
     assert not hasattr(no_off.decoder, "off_out")
-    assert torch.isfinite(no_off.loss(torch.randn(n, 16), batch)[0])
+    assert torch.isfinite(no_off.loss(feats, batch)[0])
 
 
 def test_bad_config():

@@ -8,8 +8,13 @@ for each query its ``max_neighbors`` nearest current points within ``radius``
 
 Decoder (the authors' "InterpNet"): every (query, neighbour) pair is one prediction from
 ``[F_j, q - p_j]`` (the neighbour's encoder feature and the metric offset) through
-Linear-ReLU-Linear-ReLU-Linear-Linear, 128 wide; loss = mean binary cross-entropy over pairs (each
-pair carries its query's label), plus optionally an L1 intensity term on the near-surface pairs.
+Linear-ReLU-Linear-ReLU-Linear-Linear, 128 wide, two outputs (occupancy logit, intensity);
+loss = mean binary cross-entropy over pairs (each pair carries its query's label) + ``intensity_weight``
+(1, as the authors) x mean L1 of the intensity over the pairs of near-surface queries (behind and
+in front of a return), whose target is their return's intensity normalised to [0, 1] (nuScenes'
+0..255 divided by 255, KITTI remission as it is). A scan whose intensities are all 0 (a custom
+format without the field) supervises no intensity; ``intensity_weight: 0`` drops the head (TOP's
+port).
 
 Deviations from the authors' ports (baselines.md section 1.6), all deliberate:
 
@@ -43,6 +48,17 @@ from topmos.pretext.base import (
 )
 
 
+def intensity_targets(intensity: np.ndarray, divisor: float | None = None) -> np.ndarray:
+    """(N,) float32 intensity in [0, 1] per return, or all -1 (not supervised) for a scan without
+    intensity (all 0). ``divisor`` None: 255 if any value exceeds 1 (nuScenes), else 1 (KITTI)."""
+    inten = np.asarray(intensity, np.float32)
+    if len(inten) == 0 or not np.any(inten != 0):
+        return np.full(len(inten), -1.0, np.float32)
+    if divisor is None:
+        divisor = 255.0 if float(inten.max()) > 1.0 else 1.0
+    return np.clip(inten / np.float32(divisor), 0.0, 1.0).astype(np.float32)
+
+
 class AlsoConfig(PretextConfig):
     """ALSO settings; defaults are the authors' nuScenes values (KITTI-type data: 4096 queries)."""
 
@@ -51,9 +67,11 @@ class AlsoConfig(PretextConfig):
     radius: float = Field(1.0, gt=0)  # m, neighbourhood ball
     max_neighbors: int = Field(32, ge=1)
     hidden: int = Field(128, ge=1)
-    # intensity regression (original ALSO); TOP's port and the default here leave it off
-    intensity_weight: float = Field(0.0, ge=0)
-    intensity_divisor: float = Field(255.0, gt=0)  # nuScenes 0..255; use 1 for KITTI remission
+    # intensity regression with the authors' weight 1 (TOP's port left it out: 0 drops the head)
+    intensity_weight: float = Field(1.0, ge=0)
+    # intensity -> [0, 1]; None: per scan, 255 if any value exceeds 1 (nuScenes 0..255), else 1
+    # (KITTI remission, the simulator's KITTI layout)
+    intensity_divisor: float | None = Field(None, gt=0)
 
 
 class AlsoTask(PretextTask):
@@ -103,7 +121,7 @@ class AlsoTask(PretextTask):
             "pair_label": q.label[qrow],
         }
         if cfg.intensity_weight > 0:
-            inten = np.asarray(current.intensity, np.float32)[q.source] / cfg.intensity_divisor
+            inten = intensity_targets(current.intensity, cfg.intensity_divisor)[q.source]
             inten = np.where(q.kind == ALSO_FAR, -1.0, inten).astype(np.float32)
             out["pair_intensity"] = inten[qrow]
         return out

@@ -17,6 +17,11 @@ then in the main process::
     F       = encoder(...)[current rows]             # (sum N_b, d), sample 0's points first
     loss, logs = task.loss(F, batch)
 
+A method whose ``encoder_output`` is ``"voxels"`` (the dense baselines 4DOcc and UnO) gets
+instead a :class:`topmos.models.bev.VoxelFeatures`: the encoder's features at its sparse sites of
+every input time slice, with their metric centres (augmented frame), time index and sample
+(:func:`encoder_features` builds either from one encoder pass).
+
 Targets that refer to a current point (a beam) store its row in ``sample.current.points``;
 ``collate`` shifts them by the number of current points of the preceding samples
 (:func:`concat_with_offsets`).
@@ -25,7 +30,7 @@ Targets that refer to a current point (a beam) store its row in ``sample.current
 from __future__ import annotations
 
 from abc import ABC, abstractmethod
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch
@@ -33,6 +38,7 @@ from torch import nn
 
 from topmos.config import Config
 from topmos.geometry.augment import Augmentation
+from topmos.models.bev import VoxelFeatures
 
 
 class PretextConfig(Config):
@@ -46,11 +52,15 @@ class PretextTask(nn.Module, ABC):
         name: the ``--method`` name (the key in :data:`topmos.pretext.registry.PRETEXT`).
         config_class: its :class:`PretextConfig` subclass.
         needs_overlap_cache: True if ``make_targets`` needs a pre-processed cache entry (TOP).
+        encoder_output: what :meth:`loss` takes as ``features``: ``"points"``, the features of
+            the batch's current points (sum N_b, d), or ``"voxels"``, a
+            :class:`~topmos.models.bev.VoxelFeatures` of every input time slice.
     """
 
     name: ClassVar[str]
     config_class: ClassVar[type[PretextConfig]] = PretextConfig
     needs_overlap_cache: ClassVar[bool] = False
+    encoder_output: ClassVar[Literal["points", "voxels"]] = "points"
 
     def __init__(self, feature_dim: int, config: PretextConfig | None = None):
         super().__init__()
@@ -92,6 +102,27 @@ class PretextTask(nn.Module, ABC):
     def zero_logs(self, like: torch.Tensor) -> dict[str, torch.Tensor]:
         """Every name of :meth:`log_keys` as a float32 zero on ``like``'s device (empty batches)."""
         return {k: like.new_zeros((), dtype=torch.float32) for k in self.log_keys()}
+
+
+def encoder_features(
+    encoder: Any, inputs: dict[str, Any], output: Literal["points", "voxels"] = "points"
+) -> torch.Tensor | VoxelFeatures:
+    """One encoder pass over a batched 4D input (:func:`topmos.models.batch.collate_inputs`).
+
+    ``"points"``: (sum N_b, d) features of every sample's current points (``current_index``,
+    sample 0's first); ``"voxels"``: the :class:`VoxelFeatures` of all sparse sites.
+    """
+    vox = encoder.voxelize(inputs["points"], inputs["time_index"], inputs["batch_index"])
+    feats = encoder.forward_voxels(vox)
+    if output == "voxels":
+        return VoxelFeatures.from_voxels(vox, feats, encoder.config.voxel_size)
+    rows = vox.point_to_voxel.index_select(0, inputs["current_index"].to(feats.device))
+    return feats.index_select(0, rows)
+
+
+def feature_tensor(features: torch.Tensor | VoxelFeatures) -> torch.Tensor:
+    """The feature matrix of either kind of encoder output."""
+    return features.features if isinstance(features, VoxelFeatures) else features
 
 
 def zero_loss(module: nn.Module, *tensors: torch.Tensor) -> torch.Tensor:

@@ -7,18 +7,22 @@ sweeps (``sample.adjacent`` with offset 1..n_future; nuScenes keyframes: 0.5 .. 
 current frame) to the return. Returns, origins and the current points are transformed by the
 same ``aug`` as the encoder input (TOP's port forgot this for the rays; baselines.md 2.7).
 
-Decoder: the current points' encoder features are splatted into a BEV grid over the bounded area
-(:class:`topmos.models.bev.BEVNeck`: scatter-mean + log-count, 1x1 projection, ``head_layers``
-3x3 convs with BN + ReLU on all but the last) whose ``T * Z`` output channels are reshaped to a
-density grid ``sigma = ReLU(.)`` of shape (B, T, Z, Y, X). Depth along each future ray is
-rendered through its step's grid (:func:`topmos.models.render.render_depth`) and compared with
-the true range clipped at the grid exit by L1 (metres), mean over valid rays.
+Decoder: the encoder's voxel features of all ``time_slices`` input scans are splatted into a BEV
+grid over the bounded area with time as channels (:class:`topmos.models.bev.BEVNeck`: per cell
+and slice the mean feature, log-count and height occupancy, one 1x1 projection; a multi-scale
+context stage of ``context_levels``; ``head_layers`` 3x3 convs with BN + ReLU on all but the
+last) whose ``T * Z`` output channels are reshaped to a density grid ``sigma = ReLU(.)`` of shape
+(B, T, Z, Y, X). Depth along each future ray is rendered through its step's grid
+(:func:`topmos.models.render.render_depth`) and compared with the true range clipped at the grid
+exit by L1 (metres), mean over valid rays.
 
-Deviation (baselines.md section 4): TOP's port fed the neck the 4D UNet's sparse voxel output
-over all six time slices; here it gets the current points' features only (the common interface).
-The rendering uses autograd (exact gradient of the logged mean L1) instead of the authors'
-hand-written CUDA backward, which summed un-normalised per-ray gradients. Future sensor poses are
-used to place the rays: fine for pre-training, and the same as the original.
+As TOP's port, the neck reads the 4D UNet's voxel output over all input time slices (the port
+sum-pooled over time; here time stays in the channels, see :mod:`topmos.models.bev`); the
+original 4DOcc had its own 2D encoder over the past occupancy, whose multi-scale receptive field
+the context stage stands in for. The rendering uses autograd (exact gradient of the logged mean
+L1) instead of the authors' hand-written CUDA backward, which summed un-normalised per-ray
+gradients. Future sensor poses are used to place the rays: fine for pre-training, and the same as
+the original.
 """
 
 from __future__ import annotations
@@ -33,16 +37,19 @@ from topmos.config.window import Box
 from topmos.geometry.augment import Augmentation
 from topmos.geometry.grid import BoxGrid
 from topmos.geometry.rays import choose_rays
-from topmos.models.bev import BEVNeck
+from topmos.models.bev import BEVNeck, VoxelFeatures
 from topmos.models.render import render_depth
 from topmos.pretext.base import (
     PretextConfig,
     PretextTask,
     batch_ids,
     concat_with_offsets,
-    coordinate_dtype,
     zero_loss,
 )
+
+#: default context stage: 4 levels (guaranteed receptive field 65 cells: 13 m at 0.2 m); the
+#: share of future returns with no input voxel within the field, measured in docs/baselines.md
+CONTEXT_LEVELS = 4
 
 
 class Occ4DConfig(PretextConfig):
@@ -55,9 +62,12 @@ class Occ4DConfig(PretextConfig):
     rays_per_sweep: int = Field(1000, ge=1)
     head_channels: int | None = Field(None, ge=1)  # width of the 3x3 stack (None: T * Z, as TOP)
     head_layers: int = Field(5, ge=1)
-    # stride-2 levels of a multi-scale context stage before the 3x3 stack (0 = TOP's plain stack;
-    # the original 4DOcc had a multi-scale 2D encoder, 5 plain layers at 0.2 m see only +-1 m)
-    context_levels: int = Field(0, ge=0)
+    # stride-2 levels of a multi-scale context stage before the 3x3 stack (0 = TOP's plain stack,
+    # whose 5 layers at 0.2 m see +-1 m; the original 4DOcc had a multi-scale 2D encoder)
+    context_levels: int = Field(CONTEXT_LEVELS, ge=0)
+    # input time slices of the neck (the run's data.window.n_input; filled in from it by
+    # topmos.pretext.registry.pretext_settings when left unset; 6 when the task is built alone)
+    time_slices: int | None = Field(None, ge=1)
     # render this many rays at a time under checkpointing (saves the (rays x cells) activations,
     # costs one density-sized gradient buffer per chunk); None: all rays at once
     chunk_rays: int | None = Field(None, ge=1)
@@ -71,6 +81,7 @@ class Occ4DTask(PretextTask):
 
     name = "occ4d"
     config_class = Occ4DConfig
+    encoder_output = "voxels"
     config: Occ4DConfig
 
     def __init__(self, feature_dim: int, config: Occ4DConfig | None = None):
@@ -88,6 +99,9 @@ class Occ4DTask(PretextTask):
             hidden=cfg.head_channels or out,
             n_layers=cfg.head_layers,
             context_levels=cfg.context_levels,
+            time_slices=cfg.time_slices or 6,
+            z_range=cfg.area.z,
+            height_cell=cfg.cell,
         )
 
     def make_targets(
@@ -99,9 +113,8 @@ class Occ4DTask(PretextTask):
     ) -> dict[str, np.ndarray]:
         """Rays of the future sweeps and the current points, in the augmented current frame.
 
-        Returns ``points`` (N, 3) f32 (current points, for the BEV splat), ``ray_origin`` and
-        ``ray_end`` (R, 3) f32 (metres), ``ray_step`` (R,) i64 future step 0..n_future-1
-        (offset - 1).
+        Returns ``ray_origin`` and ``ray_end`` (R, 3) f32 (metres), ``ray_step`` (R,) i64 future
+        step 0..n_future-1 (offset - 1).
         """
         cfg = self.config
         origins, ends, steps = [], [], []
@@ -120,21 +133,13 @@ class Occ4DTask(PretextTask):
                 f"(offsets 1..{cfg.n_future}); build samples with n_future >= 1"
             )
         return {
-            "points": aug.positions(np.asarray(sample.current.points, np.float32)),
             "ray_origin": np.concatenate(origins).astype(np.float32),
             "ray_end": np.concatenate(ends).astype(np.float32),
             "ray_step": np.concatenate(steps),
         }
 
     def collate(self, targets: list[dict[str, np.ndarray]], n_current: list[int]) -> dict[str, Any]:
-        for b, (t, n) in enumerate(zip(targets, n_current, strict=True)):
-            if len(t["points"]) != n:
-                raise ValueError(
-                    f"4DOcc collate: sample {b} has {len(t['points'])} points, not {n}"
-                )
         return {
-            "points": concat_with_offsets(targets, "points"),
-            "point_batch": batch_ids(targets, "points"),
             "ray_origin": concat_with_offsets(targets, "ray_origin"),
             "ray_end": concat_with_offsets(targets, "ray_end"),
             "ray_step": concat_with_offsets(targets, "ray_step"),
@@ -142,20 +147,16 @@ class Occ4DTask(PretextTask):
             "batch_size": len(targets),
         }
 
-    def density(self, features: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
+    def density(self, features: VoxelFeatures, batch: dict[str, Any]) -> torch.Tensor:
         """(B, T, Z, Y, X) non-negative density per cell length."""
-        dev = features.device
         b = int(batch["batch_size"])
-        out = self.neck(
-            features,
-            batch["points"].to(dev, coordinate_dtype(features))[:, :2],
-            batch["point_batch"].to(dev),
-            b,
-        )
+        if features.batch_size != b:
+            raise ValueError(f"4DOcc: {features.batch_size} samples of features, {b} of targets")
+        out = self.neck(features)
         z, y, x = self.grid.shape_zyx
         return torch.relu(out.view(b, self.config.n_future, z, y, x))
 
-    def render(self, features: torch.Tensor, batch: dict[str, Any]):
+    def render(self, features: VoxelFeatures, batch: dict[str, Any]):
         """Rendered vs target depth of every ray (:class:`topmos.models.render.RenderedDepth`)."""
         sigma = self.density(features, batch)
         b, t = sigma.shape[:2]
@@ -173,12 +174,13 @@ class Occ4DTask(PretextTask):
         return ("loss", "l1", "abs_rel", "valid_rays")
 
     def loss(
-        self, features: torch.Tensor, batch: dict[str, Any]
+        self, features: VoxelFeatures, batch: dict[str, Any]
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         r = self.render(features, batch)
         v = r.valid
         if not bool(v.any()):
-            return zero_loss(self, features), self.zero_logs(features)
+            f = features.features
+            return zero_loss(self, f), self.zero_logs(f)
         err = (r.depth[v] - r.target[v]).abs().float()
         loss = err.mean()
         with torch.no_grad():

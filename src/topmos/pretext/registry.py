@@ -34,9 +34,24 @@ def available_pretext() -> list[str]:
 
 
 def pretext_settings(config: PretrainConfig) -> PretextConfig:
-    """The run's ``pretext`` section validated by its method's ``config_class``."""
+    """The run's ``pretext`` section validated by its method's ``config_class``.
+
+    A method setting ``time_slices`` left unset (the dense baselines' neck) becomes the run's
+    ``data.window.n_input``: the neck has one channel group per input scan.
+    """
     cls = get_pretext(config.method).config_class
     try:
-        return cls.model_validate(config.pretext)
+        settings = cls.model_validate(config.pretext)
     except ValueError as exc:
         raise ConfigError(f"invalid 'pretext' settings for {config.method!r}:\n{exc}") from exc
+    if "time_slices" in cls.model_fields:
+        n_input = config.data.window.n_input
+        slices = getattr(settings, "time_slices", None)
+        if slices is None:
+            settings = settings.model_copy(update={"time_slices": n_input})
+        elif slices < n_input:
+            raise ConfigError(
+                f"pretext.time_slices={slices} is less than data.window.n_input={n_input}: "
+                f"the {config.method} neck needs one slice per input scan"
+            )
+    return settings

@@ -10,16 +10,18 @@ origins are transformed by the sample's ``aug`` before sampling (TOP's port did 
 3.7), and queries outside the bounded area are dropped so that every label has features.
 
 Decoder (TOP's port of UnO, baselines.md 3.3, with its collapsed residual blocks fixed to
-Linear-ReLU-Linear): a BEV feature map ``Z`` (:class:`topmos.models.bev.BEVNeck` over the current
-points' features), ``z_q = bilinear(Z, x, y)``; an offset MLP on ``(enc(q), z_q)`` predicts
+Linear-ReLU-Linear): a BEV feature map ``Z`` (:class:`topmos.models.bev.BEVNeck` over the
+encoder's voxel features of all input time slices, time as channels, with a multi-scale context
+stage), ``z_q = bilinear(Z, x, y)``; an offset MLP on ``(enc(q), z_q)`` predicts
 ``n_offsets`` xy offsets (metres) for a second bilinear read; a residual MLP on ``enc(q)`` and
 ``[z_q, z_offsets]`` gives the occupancy logit; binary cross-entropy, mean over queries.
 ``enc(q)`` is the 4D sine-cosine encoding :func:`topmos.models.encoding.positional_encoding_4d`
 of ``(x, y, z, t)`` (TOP's port fed raw coordinates to a Linear layer).
 
-Deviation (baselines.md section 4): the BEV map comes from the current points' features only,
-not the 4D UNet's voxel output over all time slices; future occupancy is decoded from it with
-``t`` as an input. Future sensor poses place the future rays (fine for pre-training).
+As TOP's port, the BEV map is built from the 4D UNet's voxel output over all input time slices
+(the port sum-pooled over time; here time stays in the channels, see :mod:`topmos.models.bev`);
+future occupancy is decoded from it with ``t`` as an input. Future sensor poses place the future
+rays (fine for pre-training).
 """
 
 from __future__ import annotations
@@ -36,7 +38,7 @@ from topmos.config.window import Box
 from topmos.geometry.augment import Augmentation
 from topmos.geometry.grid import BoxGrid
 from topmos.geometry.rays import choose_rays, free_occupied_samples
-from topmos.models.bev import BEVNeck, bilinear_lookup
+from topmos.models.bev import BEVNeck, VoxelFeatures, bilinear_lookup
 from topmos.models.encoding import positional_encoding_4d
 from topmos.pretext.base import (
     PretextConfig,
@@ -46,6 +48,10 @@ from topmos.pretext.base import (
     coordinate_dtype,
     zero_loss,
 )
+
+#: default context stage: 3 levels (guaranteed receptive field 33 cells: 13 m at 0.4 m); the
+#: share of queries with no input voxel within the field, measured in docs/baselines.md
+CONTEXT_LEVELS = 3
 
 
 class UnoConfig(PretextConfig):
@@ -60,7 +66,11 @@ class UnoConfig(PretextConfig):
     epsilon: float = Field(0.1, gt=0)  # m, occupied buffer behind each return
     bev_channels: int = Field(128, ge=1)
     neck_layers: int = Field(5, ge=1)
-    context_levels: int = Field(0, ge=0)  # multi-scale context stage in the neck (0 = TOP's)
+    # stride-2 levels of the neck's multi-scale context stage (0 = TOP's plain stack)
+    context_levels: int = Field(CONTEXT_LEVELS, ge=0)
+    # input time slices of the neck (the run's data.window.n_input; filled in from it by
+    # topmos.pretext.registry.pretext_settings when left unset; 6 when the task is built alone)
+    time_slices: int | None = Field(None, ge=1)
     hidden: int = Field(16, ge=1)  # decoder width (TOP: 16)
     n_offsets: int = Field(1, ge=0)  # learned offsets for a second lookup (TOP: 1; 0 disables)
     pos_dim: int = Field(64, ge=8, multiple_of=8)  # width of the (x, y, z, t) encoding
@@ -148,6 +158,7 @@ class UnoTask(PretextTask):
 
     name = "uno"
     config_class = UnoConfig
+    encoder_output = "voxels"
     config: UnoConfig
 
     def __init__(self, feature_dim: int, config: UnoConfig | None = None):
@@ -165,6 +176,9 @@ class UnoTask(PretextTask):
             hidden=cfg.bev_channels,
             n_layers=cfg.neck_layers,
             context_levels=cfg.context_levels,
+            time_slices=cfg.time_slices or 6,
+            z_range=cfg.area.z,
+            height_cell=cfg.bev_cell,
         )
         self.decoder = UnoDecoder(
             cfg.bev_channels,
@@ -185,8 +199,7 @@ class UnoTask(PretextTask):
     ) -> dict[str, np.ndarray]:
         """Balanced free / occupied queries of the present and future sweeps (augmented frame).
 
-        Returns ``points`` (N, 3) f32 (current points, for the BEV splat), ``query`` (Q, 4) f32
-        ``(x, y, z, t)`` (metres, seconds), ``label`` (Q,) f32 (1 occupied, 0 free), ``step`` (Q,)
+        Returns ``query`` (Q, 4) f32 ``(x, y, z, t)`` (metres, seconds), ``label`` (Q,) f32 (1 occupied, 0 free), ``step`` (Q,)
         i8 sweep offset (0 current, 1.. future).
         """
         cfg = self.config
@@ -214,46 +227,41 @@ class UnoTask(PretextTask):
             raise ValueError(f"UnO: sample {sample.sequence}/{sample.index} has no points")
         query = np.concatenate([np.concatenate(xyz), np.concatenate(t)[:, None]], axis=1)
         return {
-            "points": aug.positions(np.asarray(sample.current.points, np.float32)),
             "query": query.astype(np.float32),
             "label": np.concatenate(lab).astype(np.float32),
             "step": np.concatenate(step),
         }
 
     def collate(self, targets: list[dict[str, np.ndarray]], n_current: list[int]) -> dict[str, Any]:
-        for b, (t, n) in enumerate(zip(targets, n_current, strict=True)):
-            if len(t["points"]) != n:
-                raise ValueError(f"UnO collate: sample {b} has {len(t['points'])} points, not {n}")
         return {
-            "points": concat_with_offsets(targets, "points"),
-            "point_batch": batch_ids(targets, "points"),
             "query": concat_with_offsets(targets, "query"),
             "label": concat_with_offsets(targets, "label"),
             "query_batch": batch_ids(targets, "query"),
             "batch_size": len(targets),
         }
 
-    def forward(self, features: torch.Tensor, batch: dict[str, Any]) -> torch.Tensor:
+    def forward(self, features: VoxelFeatures, batch: dict[str, Any]) -> torch.Tensor:
         """(Q,) occupancy logits of the batch's queries (coordinates kept in float32)."""
-        dev, dt = features.device, coordinate_dtype(features)
-        bev = self.neck(
-            features,
-            batch["points"].to(dev, dt)[:, :2],
-            batch["point_batch"].to(dev),
-            int(batch["batch_size"]),
-        )
+        f = features.features
+        if features.batch_size != int(batch["batch_size"]):
+            raise ValueError(
+                f"UnO: {features.batch_size} samples of features, {batch['batch_size']} of targets"
+            )
+        bev = self.neck(features)
+        dev, dt = f.device, coordinate_dtype(f)
         return self.decoder(bev, batch["query"].to(dev, dt), batch["query_batch"].to(dev))
 
     def log_keys(self) -> tuple[str, ...]:
         return ("loss", "bce", "accuracy", "iou_occupied", "iou_free", "queries")
 
     def loss(
-        self, features: torch.Tensor, batch: dict[str, Any]
+        self, features: VoxelFeatures, batch: dict[str, Any]
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         logit = self(features, batch).float()
         label = batch["label"].to(logit.device, torch.float32)
         if len(label) == 0:
-            return zero_loss(self, features), self.zero_logs(features)
+            f = features.features
+            return zero_loss(self, f), self.zero_logs(f)
         loss = F.binary_cross_entropy_with_logits(logit, label)
         with torch.no_grad():
             pred, occ = logit > 0, label > 0.5

@@ -1,8 +1,9 @@
 """The method-agnostic pre-training LightningModule: shared 4D encoder + one pretext task.
 
 ``training_step``: voxelize the batch's 4D input, run the encoder, take the features of every
-sample's current points (``batch["current_index"]``, sample 0's first) and hand them to
-``task.loss``. Every scalar the task returns is logged under ``train/``: ``<name>_step`` is this
+sample's current points (``batch["current_index"]``, sample 0's first), or for a method whose
+``encoder_output`` is ``"voxels"`` the features of all sparse sites with their positions and
+times (:func:`topmos.pretext.base.encoder_features`), and hand them to ``task.loss``. Every scalar the task returns is logged under ``train/``: ``<name>_step`` is this
 rank's value of the step (no collective between forward and backward), ``<name>_epoch`` the
 epoch mean over all samples of all DDP ranks (synchronised once, at the end of the epoch). The
 task must return the same names on every step (``task.log_keys()``, checked here), and the
@@ -31,8 +32,9 @@ from lightning.pytorch.utilities import rank_zero_warn
 from torch import Tensor
 
 from topmos.config import PretrainConfig
+from topmos.models.bev import VoxelFeatures
 from topmos.models.encoder import SparseUNet4D
-from topmos.pretext.base import PretextTask, zero_loss
+from topmos.pretext.base import PretextTask, encoder_features, zero_loss
 from topmos.pretext.registry import get_pretext, pretext_settings
 from topmos.training.schedule import warmup_cosine
 
@@ -165,17 +167,13 @@ class PretrainModule(NonFiniteSkipMixin, L.LightningModule):
             "lower optim.lr_max, try train.precision=32-true or check the data",
         )
 
-    def current_features(self, batch: dict[str, Any]) -> Tensor:
-        """(sum N_b, d) encoder features of the batch's current points, sample 0's first."""
-        enc = self.encoder
-        vox = enc.voxelize(batch["points"], batch["time_index"], batch["batch_index"])
-        voxel_features = enc.forward_voxels(vox)
-        rows = vox.point_to_voxel.index_select(0, batch["current_index"])
-        return voxel_features.index_select(0, rows)
+    def task_features(self, batch: dict[str, Any]) -> Tensor | VoxelFeatures:
+        """The encoder output the task takes (``task.encoder_output``): the features of the
+        batch's current points (sum N_b, d), sample 0's first, or all sites' VoxelFeatures."""
+        return encoder_features(self.encoder, batch, self.task.encoder_output)
 
     def forward(self, batch: dict[str, Any]) -> tuple[Tensor, dict[str, Tensor]]:
-        features = self.current_features(batch)
-        return self.task.loss(features, batch["targets"])
+        return self.task.loss(self.task_features(batch), batch["targets"])
 
     def training_step(self, batch: dict[str, Any], batch_idx: int) -> Tensor:
         loss, logs = self(batch)
