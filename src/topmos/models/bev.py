@@ -20,6 +20,7 @@ Layout: ``(B, C, Y, X)``; BEV cell ``(iy, ix)`` covers
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass
 
@@ -219,6 +220,7 @@ def _conv_stack(hidden: int, out_dim: int, n_layers: int, context_levels: int) -
     return layers
 
 
+@functools.lru_cache(maxsize=None)
 def receptive_radius(n_layers: int, context_levels: int) -> int:
     """Guaranteed receptive field of the neck's convolutions, in cells (Chebyshev radius).
 
