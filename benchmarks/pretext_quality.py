@@ -250,6 +250,8 @@ def eval_samples(cfg: Any, data: dict[str, Any], per_street: int) -> list[Any]:
     out = []
     for seq in data["held"]:
         keys = cfg.data.window.keyframes(len(seq))
+        if not keys:
+            raise SystemExit(f"{seq.name}: {len(seq)} keyframes are too few for the window")
         pick = np.unique(np.linspace(0, len(keys) - 1, per_street).round().astype(int))
         builder = SampleBuilder.from_window(seq, cfg.data.window)
         out += [builder[keys[i]] for i in pick]
@@ -387,7 +389,7 @@ def coverage(args: argparse.Namespace) -> list[dict[str, Any]]:
     from topmos.pretext.registry import get_pretext, pretext_settings
 
     streets = [
-        simulate_keyframes(args.coverage_preset, args.keyframes, seed=900 + i)
+        simulate_keyframes(args.coverage_preset, args.coverage_keyframes, seed=900 + i)
         for i in range(args.coverage_streets)
     ]
     rows = []
@@ -474,6 +476,7 @@ def main() -> None:
     p.add_argument("--coverage-only", action="store_true")
     p.add_argument("--coverage-preset", default="nuscenes", help="sensor of the coverage streets")
     p.add_argument("--coverage-streets", type=int, default=2)
+    p.add_argument("--coverage-keyframes", type=int, default=14, help="(6 input + 6 future)")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every method")
     p.add_argument("--json", help="write all rows here")
     args = p.parse_args()
