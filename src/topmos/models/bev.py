@@ -69,7 +69,7 @@ class TimeSliceSplat(nn.Module):
     the cell (``in_dim``), ``log(1 + their number)`` (1) and the binary occupancy of the
     ``n_heights`` height bins of ``height_cell`` m from ``z_min`` (voxels outside the bins count in
     the nearest one), i.e. ``T (in_dim + 1 + n_heights)`` channels, then a 1x1 convolution to
-    ``out_dim``. Computed without building those channels (at 0.2 m they would be 700 x 700 x 780
+    ``out_dim``. Computed without building those channels (at 0.2 m they would be 700 x 700 x 1044
     per sample): the convolution is linear, so each voxel's ``W_s f / n(cell, s)`` and each
     occupied (cell, slice, height) bin's ``E[s, h]`` are scattered into the cells directly.
     Sums are accumulated in at least float32. Voxels outside the area are dropped.
@@ -119,7 +119,8 @@ class TimeSliceSplat(nn.Module):
         return s
 
     def cells(self, vox: VoxelFeatures) -> tuple[torch.Tensor, torch.Tensor]:
-        """(keep (V,) bool inside the area and batch, flat cell ``(b * Y + iy) * X + ix`` of those)."""
+        """``keep`` (V,) bool, inside the area and batch; flat cells ``(b * Y + iy) * X + ix`` of
+        the kept voxels."""
         ny, nx = self.shape_yx
         xy = vox.xyz[:, :2].to(torch.float64)
         ix = torch.floor((xy[:, 0] - self.lower_xy[0]) / self.cell).long()
@@ -165,7 +166,7 @@ class TimeSliceSplat(nn.Module):
             0, cs // t, torch.log1p(cs_count.to(acc))[:, None] * self.count_weight[cs % t].to(acc)
         )
         out.index_add_(0, csh // (t * h), self.height_weight[csh % (t * h)].to(acc))
-        out = out + self.bias.to(acc)
+        out += self.bias.to(acc)  # in place: at 0.2 m this map is ~1 GB per sample
         return out.view(vox.batch_size, ny, nx, self.out_dim).permute(0, 3, 1, 2).contiguous()
 
 
@@ -220,7 +221,7 @@ def _conv_stack(hidden: int, out_dim: int, n_layers: int, context_levels: int) -
     return layers
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def receptive_radius(n_layers: int, context_levels: int) -> int:
     """Guaranteed receptive field of the neck's convolutions, in cells (Chebyshev radius).
 

@@ -9,12 +9,12 @@ for each query its ``max_neighbors`` nearest current points within ``radius``
 Decoder (the authors' "InterpNet"): every (query, neighbour) pair is one prediction from
 ``[F_j, q - p_j]`` (the neighbour's encoder feature and the metric offset) through
 Linear-ReLU-Linear-ReLU-Linear-Linear, 128 wide, two outputs (occupancy logit, intensity);
-loss = mean binary cross-entropy over pairs (each pair carries its query's label) + ``intensity_weight``
-(1, as the authors) x mean L1 of the intensity over the pairs of near-surface queries (behind and
-in front of a return), whose target is their return's intensity normalised to [0, 1] (nuScenes'
-0..255 divided by 255, KITTI remission as it is). A scan whose intensities are all 0 (a custom
-format without the field) supervises no intensity; ``intensity_weight: 0`` drops the head (TOP's
-port).
+loss = mean binary cross-entropy over pairs (each pair carries its query's label)
++ ``intensity_weight`` (1, as the authors) x mean L1 of the intensity over the pairs of
+near-surface queries (behind and in front of a return), whose target is their return's intensity
+normalised to [0, 1] (nuScenes' 0..255 divided by 255, KITTI remission as it is). A scan whose
+intensities are all 0 (a custom format without the field) supervises no intensity;
+``intensity_weight: 0`` drops the head (TOP's port).
 
 Deviations from the authors' ports (baselines.md section 1.6), all deliberate:
 

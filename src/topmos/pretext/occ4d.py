@@ -4,8 +4,8 @@ the future LiDAR depth through it.
 Targets (per sample, numpy, after the sample's augmentation): for each of the ``n_future`` future
 sweeps (``sample.adjacent`` with offset 1..n_future; nuScenes keyframes: 0.5 .. 3 s), up to
 ``rays_per_sweep`` returns chosen uniformly, each a ray from that sweep's sensor origin (in the
-current frame) to the return. Returns, origins and the current points are transformed by the
-same ``aug`` as the encoder input (TOP's port forgot this for the rays; baselines.md 2.7).
+current frame) to the return. Returns and origins are transformed by the same ``aug`` as the
+encoder input (TOP's port forgot this for the rays; baselines.md 2.7).
 
 Decoder: the encoder's voxel features of all ``time_slices`` input scans are splatted into a BEV
 grid over the bounded area with time as channels (:class:`topmos.models.bev.BEVNeck`: per cell
@@ -111,7 +111,7 @@ class Occ4DTask(PretextTask):
         rng: np.random.Generator,
         cache_entry: Any | None = None,
     ) -> dict[str, np.ndarray]:
-        """Rays of the future sweeps and the current points, in the augmented current frame.
+        """Rays of the future sweeps, in the augmented current frame.
 
         Returns ``ray_origin`` and ``ray_end`` (R, 3) f32 (metres), ``ray_step`` (R,) i64 future
         step 0..n_future-1 (offset - 1).

@@ -199,8 +199,8 @@ class UnoTask(PretextTask):
     ) -> dict[str, np.ndarray]:
         """Balanced free / occupied queries of the present and future sweeps (augmented frame).
 
-        Returns ``query`` (Q, 4) f32 ``(x, y, z, t)`` (metres, seconds), ``label`` (Q,) f32 (1 occupied, 0 free), ``step`` (Q,)
-        i8 sweep offset (0 current, 1.. future).
+        Returns ``query`` (Q, 4) f32 ``(x, y, z, t)`` (metres, seconds), ``label`` (Q,) f32
+        (1 occupied, 0 free), ``step`` (Q,) i8 sweep offset (0 current, 1.. future).
         """
         cfg = self.config
         sweeps = [(np.asarray(sample.current.points), np.zeros(3), 0.0, 0)]

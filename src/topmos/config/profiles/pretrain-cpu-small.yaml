@@ -19,10 +19,12 @@ methods:
     data: {window: {n_past: 0, n_future: 0}}
     pretext: {n_queries: 512}
   occ4d:
-    # a 1 m grid (140 x 140 x 9 cells) and fewer rays
+    # a 1 m grid (140 x 140 x 9 cells) and fewer rays; the neck keeps its context stage (4
+    # levels: +-65 cells)
     data: {window: {n_past: 0}}
     pretext: {cell: 1.0, rays_per_sweep: 200, head_channels: 32}
   uno:
-    # a 1 m BEV (140 x 140), a narrower neck and fewer rays
+    # a 1 m BEV (140 x 140), a narrower neck (context stage of 3 levels: +-33 cells) and fewer
+    # rays
     data: {window: {n_past: 0}}
     pretext: {bev_cell: 1.0, bev_channels: 32, rays_per_sweep: 200}
