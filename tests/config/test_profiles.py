@@ -44,7 +44,8 @@ def test_each_method_has_its_authors_schedule(method, schedule, past, future):
 def test_every_registered_method_has_a_section_in_every_profile():
     for profile in profile_names("pretrain"):
         assert method_names(profile) == sorted(PRETEXT)
-    assert profile_names("pretrain") == profile_names("finetune") == ["cpu-small", "paper"]
+    assert profile_names("pretrain") == ["cpu-small", "paper"]
+    assert profile_names("finetune") == ["cpu-small", "kitti", "paper"]
     assert profile_names("preprocess") == ["paper"]
 
 
@@ -68,12 +69,12 @@ def test_typed_overrides_apply_in_order_after_the_text_ones():
         overrides=["fewshot.fraction=0.5", ("fewshot.fraction", 0.2), ("loss.pos_weight", None)],
     )
     assert cfg.fewshot.fraction == 0.2 and cfg.loss.pos_weight is None
-    assert cfg.data.window.n_past == 0 and not cfg.data.window.full_window
+    assert cfg.data.window.n_past == 0 and cfg.data.window.full_window
     cfg = build("preprocess", overrides=[("window.crop", None), ("k_free", None)])
     assert (
         cfg.window.crop is None
         and cfg.k_free is None
-        and cfg == PreprocessConfig(window={"crop": None}, k_free=None)
+        and cfg == PreprocessConfig(window={"crop": None, "ego_box": "auto"}, k_free=None)
     )
 
 
@@ -108,3 +109,38 @@ def test_dense_baselines_get_one_neck_slice_per_input_scan(method):
     cfg = build("pretrain", "paper", overrides=[("method", method), "pretext.time_slices=3"])
     with pytest.raises(ConfigError, match="time_slices=3 is less than data.window.n_input=6"):
         pretext_settings(cfg)
+
+
+def test_finetune_tasks_have_a_section_in_every_profile_and_the_papers_schedule(tmp_path):
+    from topmos.config import TASK_SELECTION_METRICS
+    from topmos.config.profiles import task_names
+
+    for profile in profile_names("finetune"):
+        assert task_names(profile) == sorted(TASK_SELECTION_METRICS)
+    mos, seg = (
+        build("finetune", "paper"),
+        build("finetune", "paper", overrides=[("task", "semseg")]),
+    )
+    assert mos.task == "mos" and (mos.train.epochs, mos.train.batch_size) == (400, 4)
+    # appendix D: semantic segmentation 300 epochs at batch 4, the same optimiser as MOS
+    assert seg.task == "semseg" and (seg.train.epochs, seg.train.batch_size) == (300, 4)
+    assert seg.optim == mos.optim and seg.selection_metrics == ("miou",)
+    assert seg.semseg.label_space is None and seg.semseg.head.hidden == [64]
+    f = tmp_path / "seg.yaml"
+    f.write_text("task: semseg\nsemseg: {label_space: kitti19}\n")
+    assert build("finetune", "paper", f).train.epochs == 300  # the file's task picks its section
+    with pytest.raises(ConfigError, match="task is 'semseg' but the command asked for 'mos'"):
+        build("finetune", "paper", f, [("task", "mos")])
+    with pytest.raises(ConfigError, match="unknown fine-tuning task 'seg'"):
+        build("finetune", "paper", overrides=["task=seg"])
+    with pytest.raises(ConfigError, match="label_space"):
+        build("finetune", "paper", overrides=["task=semseg", "semseg.label_space=kitti20"])
+
+
+def test_config_label_spaces_are_the_registered_ones():
+    from typing import get_args
+
+    from topmos.config.finetune import LabelSpaceName
+    from topmos.data.label_spaces import LABEL_SPACES
+
+    assert set(get_args(LabelSpaceName)) == set(LABEL_SPACES)

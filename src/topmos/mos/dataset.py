@@ -22,24 +22,46 @@ import numpy as np
 import torch
 from torch.utils.data import Dataset
 
-from topmos.config import DataSettings
+from topmos.config import DataSettings, SampleWindow
 from topmos.data.objects import object_index_from_scan
-from topmos.data.sample import KeyframeSamples, current_mask
-from topmos.data.scan import Sequence
+from topmos.data.sample import KeyframeSamples, resolve_window
+from topmos.data.scan import Scan, Sequence
 from topmos.geometry.augment import Augmentation, AugmentConfig
 from topmos.models.batch import collate_inputs
 
 
 def sample_keyframes(
-    sequences: list[Sequence], max_scans: int | None, seed: int, salt: int = 0
+    sequences: list[Sequence],
+    max_scans: int | None,
+    seed: int,
+    salt: int = 0,
+    window: SampleWindow | None = None,
+    keys: list[tuple[int, int]] | None = None,
 ) -> list[tuple[int, int]]:
-    """All (sequence position, scan index) pairs, or a seeded sorted subset of ``max_scans``."""
-    keys = [(s, k) for s, seq in enumerate(sequences) for k in range(len(seq))]
+    """The (sequence position, scan index) pairs to use, or a seeded sorted subset of ``max_scans``.
+
+    The pairs are ``keys`` when given, else every scan, or with ``window`` its keyframes
+    (:meth:`SampleWindow.keyframes`: with ``full_window`` only scans with all ``n_input`` input
+    scans; MOS windows have no adjacent scans).
+    """
+    if keys is None:
+        keys = [
+            (s, k)
+            for s, seq in enumerate(sequences)
+            for k in (window.keyframes(len(seq)) if window is not None else range(len(seq)))
+        ]
     if max_scans is not None and len(keys) > max_scans:
         rng = np.random.default_rng([seed, 13, salt])
         pick = np.sort(rng.choice(len(keys), max_scans, replace=False))
         keys = [keys[i] for i in pick]
     return keys
+
+
+def excluded_scans(sequences: list[Sequence], window: SampleWindow) -> int:
+    """How many scans of ``sequences`` are not keyframes of ``window`` (with ``full_window``: the
+    scans that lack some of the ``n_input`` input scans, the first ``(n_input - 1) * stride`` of
+    each sequence)."""
+    return sum(len(seq) - len(window.keyframes(len(seq))) for seq in sequences)
 
 
 class MOSDataset(KeyframeSamples, Dataset):
@@ -73,19 +95,14 @@ class MOSDataset(KeyframeSamples, Dataset):
         if not keyframes:
             raise ValueError("no scans to load: the sequences are empty")
         # MOS needs no adjacent target scans, whatever the settings say
-        super().__init__(sequences, data.window.for_inputs(), keyframes)
+        super().__init__(sequences, resolve_window(data.window.for_inputs(), sequences), keyframes)
 
     def __getitem__(self, key: int | tuple[int, int]) -> dict[str, Any]:
         item, epoch, s, k = self.locate(key)
         sample = self.builder(s)[k]
         cur = sample.current
         where = cur.name or f"{sample.sequence}[{k}]"
-        if cur.mos is None:
-            if self.require_labels:
-                raise ValueError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
-            mos = np.full(len(cur), -1, np.int64)
-        else:
-            mos = cur.mos.astype(np.int64)
+        targets = self.targets(cur, where)
         points = sample.input_points
         if self.augment is not None:
             rng = np.random.default_rng([self.seed, epoch, item])
@@ -95,7 +112,7 @@ class MOSDataset(KeyframeSamples, Dataset):
             "points": np.ascontiguousarray(points, dtype=np.float32),
             "time": np.asarray(sample.input_time, dtype=np.int64),
             "n_current": int(sample.n_current),
-            "targets": mos,
+            "targets": targets,
             "key": (sample.sequence, int(k)),
         }
         if self.evaluation:
@@ -105,17 +122,32 @@ class MOSDataset(KeyframeSamples, Dataset):
     def _eval_info(self, s: int, k: int, n_current: int, where: str) -> dict[str, Any]:
         # the builder just loaded this scan; its cache spares a second read from disk
         scan = self.builder(s).full_scan(k)
-        mask = current_mask(scan.points, self.data.window)
+        mask = self.builder(s).current_mask(scan.points)
         if int(mask.sum()) != n_current:
             raise RuntimeError(
-                f"{where}: {int(mask.sum())} points pass min_range/crop but the sample has "
+                f"{where}: {int(mask.sum())} points pass min_range/ego_box/crop but the sample has "
                 f"{n_current} current points (sample builder and evaluation disagree)"
             )
         info: dict[str, Any] = {"mask": mask, "name": scan.name or where, "num_points": len(scan)}
-        if scan.mos is not None:
-            obj, groups = object_index_from_scan(scan)
-            info.update(mos=scan.mos, ego_mask=scan.ego_mask, object_index=obj, groups=groups)
+        info.update(self.eval_labels(scan))
         return info
+
+    def targets(self, scan: Scan, where: str) -> np.ndarray:
+        """(N,) int64 training labels of the (cropped) current scan: MOS 0 / 1, -1 unknown.
+        Subclasses for other tasks (semantic segmentation) override this and :meth:`eval_labels`."""
+        if scan.mos is None:
+            if self.require_labels:
+                raise ValueError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
+            return np.full(len(scan), -1, np.int64)
+        return scan.mos.astype(np.int64)
+
+    def eval_labels(self, scan: Scan) -> dict[str, Any]:
+        """The full-scan ground truth the metrics need: MOS labels, ego mask and objects (none
+        when the scan is unlabelled)."""
+        if scan.mos is None:
+            return {}
+        obj, groups = object_index_from_scan(scan)
+        return {"mos": scan.mos, "ego_mask": scan.ego_mask, "object_index": obj, "groups": groups}
 
 
 class MOSCollate:

@@ -1,14 +1,16 @@
-"""``run_finetune``: few-shot MOS fine-tuning (paper Sec. 5), from a dataset folder to tested
-checkpoints.
+"""``run_finetune``: few-shot fine-tuning (paper Sec. 5), from a dataset folder to tested
+checkpoints: MOS, or semantic segmentation with ``config.task == "semseg"`` (the paper's Table 3:
+the same few-shot selection, selection by validation mIoU, ``best_miou.ckpt`` tested).
 
 Protocol:
 
 1. The training split's sequences are partitioned with ``fewshot.seed`` into a validation set and
-   a pool; ``fewshot.fraction`` of the pool is the labelled subset
-   (:func:`~topmos.training.fewshot.select_fewshot`). Both lists are printed and saved.
+   a pool; the labelled subset is drawn from the pool, ``fewshot.fraction`` of the training
+   split's (or pool's) sequences or scans (:func:`~topmos.training.fewshot.select_fewshot`). The
+   lists and the sequence and scan shares obtained are printed and saved.
 2.-4. :func:`topmos.training.finetune.fit_mos`: initialise the encoder, train, keep a best
    checkpoint per selection metric (the run folder is described there).
-5. The test split is evaluated with both selected checkpoints
+5. The test split is evaluated with every selected checkpoint
    (:func:`topmos.pipelines.evaluate.evaluate_checkpoint`, ``test/best_<metric>/metrics.json``).
 """
 
@@ -19,7 +21,7 @@ from typing import Any
 
 import lightning as L
 
-from topmos.config import SELECTION_METRICS, FinetuneConfig
+from topmos.config import FinetuneConfig
 from topmos.data.registry import open_dataset, open_sequences
 from topmos.pipelines.evaluate import evaluate_checkpoint
 from topmos.training.fewshot import FewShotSplit, select_fewshot
@@ -41,8 +43,16 @@ def fewshot_sequences(
             raise ValueError(f"{data_path}: validation split {fs.val_split!r} has no sequences")
         val_named = [s.name for s in val_seqs]
         by_name.update({s.name: s for s in val_seqs})
+    window = config.data.window.for_inputs()
     split = select_fewshot(
-        [s.name for s in train_seqs], fs.fraction, fs.seed, fs.val_fraction, val_named
+        [s.name for s in train_seqs],
+        fs.fraction,
+        fs.seed,
+        fs.val_fraction,
+        val_named,
+        unit=fs.unit,
+        fraction_of=fs.fraction_of,
+        keyframes={s.name: window.keyframes(len(s)) for s in train_seqs},
     )
     return split, [by_name[n] for n in split.train], [by_name[n] for n in split.val]
 
@@ -59,11 +69,12 @@ def run_finetune(
     extra_callbacks: list[L.Callback] | None = None,
     console: Any = None,
 ) -> FinetuneResult:
-    """Fine-tune for MOS on a few-shot subset of the dataset at ``data_path`` (module docstring).
+    """Fine-tune on a few-shot subset of the dataset at ``data_path`` (module docstring); the task
+    (MOS or semantic segmentation) is ``config.task``.
 
     init: encoder weights (None: from scratch). resume: continue from ``out_dir/ckpt/last.ckpt``
     (without it an ``out_dir`` holding checkpoints is refused). test: evaluate the test split with
-    both selected checkpoints at the end. Returns a :class:`FinetuneResult`.
+    every selected checkpoint at the end. Returns a :class:`FinetuneResult`.
     """
     split, train_seqs, val_seqs = fewshot_sequences(data_path, config)
     result = fit_mos(
@@ -90,13 +101,14 @@ def test_selected(
     result: FinetuneResult, config: FinetuneConfig, data_path: str | Path, console: Any = None
 ) -> None:
     """Evaluate the test split with each selected checkpoint (fills ``result.test``)."""
-    for metric in SELECTION_METRICS:
+    for metric in config.selection_metrics:
         path = result.best.get(metric)
         if path is None or not path.is_file():
             if console is not None:
                 console.print(
                     f"[yellow]no checkpoint was selected by {metric} (the metric was undefined "
-                    "on every validation, e.g. no moving object there); skipping its test[/yellow]"
+                    "on every validation, e.g. no moving object or no labelled point there); "
+                    "skipping its test[/yellow]"
                 )
             continue
         ev = evaluate_checkpoint(

@@ -3,7 +3,7 @@
 # few hundred steps at 1e-4 barely move the head).
 model: {plan: tiny}
 data:
-  window: {n_past: 0, n_future: 0, full_window: false}
+  window: {n_past: 0, n_future: 0, full_window: true}
 fewshot: {val_max_scans: 16}
 optim: {lr: 1.0e-3}
 train:
@@ -14,3 +14,7 @@ train:
   # one torch thread: a second one gains ~12 % on an idle 2-core machine but made a busy one 45x
   # slower (OpenMP synchronisation); the data-loader worker uses the other core
   cpu_threads: 1
+# The tasks share this profile's settings.
+tasks:
+  mos: {}
+  semseg: {}
