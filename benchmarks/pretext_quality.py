@@ -265,7 +265,6 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
     from topmos.geometry.augment import Augmentation
     from topmos.geometry.overlap import OCCUPIED
     from topmos.models.batch import collate_inputs
-    from topmos.pretext.base import encoder_features
 
     task = module.task
     module.eval()
@@ -285,7 +284,7 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
         inputs = collate_inputs([item])
         batch = task.collate([t], [sample.n_current])
         with torch.no_grad():
-            feats = encoder_features(module.encoder, inputs, task.encoder_output)
+            feats = _encoder_features(module.encoder, inputs, task)
             if method == "occ4d":
                 r = task.render(feats, batch)
                 lo, up, cell = task.grid.lower, task.grid.upper, task.grid.cell
@@ -330,6 +329,18 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
         }
         return scores, lab, OCCUPIED
     return binary_scores(pred, lab == 1), lab, 1
+
+
+def _encoder_features(encoder: Any, inputs: dict[str, Any], task: Any) -> Any:
+    """The task's encoder output; on a version before issue 19 (no ``encoder_features``, every
+    task reads the current points) the same pass written out, so that the check runs on both."""
+    try:
+        from topmos.pretext.base import encoder_features
+    except ImportError:
+        vox = encoder.voxelize(inputs["points"], inputs["time_index"], inputs["batch_index"])
+        feats = encoder.forward_voxels(vox)
+        return feats.index_select(0, vox.point_to_voxel.index_select(0, inputs["current_index"]))
+    return encoder_features(encoder, inputs, getattr(task, "encoder_output", "points"))
 
 
 def run_quality(args: argparse.Namespace, data: dict[str, Any]) -> list[dict[str, Any]]:
@@ -474,6 +485,7 @@ def main() -> None:
     p.add_argument("--engine", default="auto", choices=("auto", "spconv", "torch"))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--coverage-only", action="store_true")
+    p.add_argument("--no-coverage", action="store_true", help="the quality check only")
     p.add_argument("--coverage-preset", default="nuscenes", help="sensor of the coverage streets")
     p.add_argument("--coverage-streets", type=int, default=2)
     p.add_argument("--coverage-keyframes", type=int, default=14, help="(6 input + 6 future)")
@@ -500,7 +512,11 @@ def main() -> None:
             f"seeds {args.seeds}, {args.threads} thread(s)",
             flush=True,
         )
-        cov = coverage(args)
+        try:
+            cov = [] if args.no_coverage else coverage(args)
+        except ImportError as e:  # a version before issue 19 has no coverage helpers
+            print(f"coverage skipped: {e}", flush=True)
+            cov = []
         rows = [] if args.coverage_only else run_quality(args, data)
     print("\ncoverage: share of query cells with no input point within the receptive field")
     print(

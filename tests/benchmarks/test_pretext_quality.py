@@ -93,6 +93,24 @@ def test_last_observed_depth_agrees_with_the_renderer_on_hard_occupancy():
     np.testing.assert_allclose(r.depth.numpy()[v], d["exit"][v], atol=2e-2)
 
 
+def test_trivial_predictors_run_without_topmos_or_torch():
+    """The bars are computed independently of the models: with ``topmos`` and ``torch`` made
+    unimportable the script's predictors still give the hand-computed values."""
+    code = (
+        "import sys; sys.modules['topmos'] = None; sys.modules['torch'] = None\n"
+        f"sys.path.insert(0, {str(SCRIPT.parent)!r})\n"
+        "import numpy as np, pretext_quality as pq\n"
+        "p = pq.class_prior(np.array([0, 0, 1]), np.array([1, 1, 0, 0]))\n"
+        "assert (p['accuracy'], p['iou_occupied']) == (0.5, 0.5), p\n"
+        "d = pq.last_observed_depth(np.array([[0.5, 0.5, 0.5]]), np.array([[9.5, 0.5, 0.5]]),\n"
+        "    np.array([[4.2, 0.3, 0.7]]), (0, 0, 0), (10, 10, 2), 1.0)\n"
+        "assert np.allclose([d['entry'][0], d['exit'][0]], [3.5, 4.5]), d\n"
+        "print('ok')\n"
+    )
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True)
+    assert proc.returncode == 0 and proc.stdout.strip() == "ok", proc.stderr[-2000:]
+
+
 @pytest.mark.slow
 def test_the_script_runs_every_method(tmp_path):
     out = tmp_path / "q.json"
