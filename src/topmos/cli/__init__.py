@@ -30,4 +30,5 @@ from topmos.cli import pretrain as _pretrain  # noqa: E402,F401
 from topmos.cli import finetune as _finetune  # noqa: E402,F401
 from topmos.cli import own as _own  # noqa: E402,F401
 from topmos.cli import demo as _demo  # noqa: E402,F401
+from topmos.cli import reproduce as _reproduce  # noqa: E402,F401
 # isort: on

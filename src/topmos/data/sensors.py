@@ -189,13 +189,17 @@ _PRESETS["nuscenes-small"] = dict(_PRESETS["nuscenes"], name="nuscenes-small", a
 _PRESETS["kitti-small"] = dict(
     _PRESETS["kitti"], name="kitti-small", azimuth_steps=512, elevations_deg=_HDL64_ELEV[::2]
 )
+# all 64 beams, 180 columns (2 deg): the beam pattern of the 64-beam target at about the ray
+# count of nuscenes-small (11.5k vs 8.7k rays), for the cpu-scale transfer experiment
+_PRESETS["kitti-64-small"] = dict(_PRESETS["kitti"], name="kitti-64-small", azimuth_steps=180)
 
 #: names accepted by :func:`get_sensor`
 SENSOR_PRESETS: tuple[str, ...] = tuple(_PRESETS)
 
 
 def get_sensor(name: str) -> SensorConfig:
-    """The preset sensor ``name`` (``nuscenes``, ``kitti``, ``nuscenes-small``, ``kitti-small``)."""
+    """The preset sensor ``name`` (``nuscenes``, ``kitti``, ``nuscenes-small``, ``kitti-small``,
+    ``kitti-64-small``)."""
     if name not in _PRESETS:
         raise ValueError(
             f"unknown sensor preset {name!r}; choose one of: {', '.join(SENSOR_PRESETS)}"

@@ -1,0 +1,131 @@
+"""`topmos reproduce`: the paper's experiments as one resumable command (:mod:`topmos.reproduce`)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from topmos.cli.app import app, fail
+
+EXPERIMENT_HELP = "table1 table2 table3 table4 iou cdf qualitative probe, or all"
+
+
+@app.command("reproduce")
+def reproduce_cmd(
+    experiments: list[str] = typer.Argument(..., help=EXPERIMENT_HELP, show_default=False),
+    scale: str = typer.Option(
+        "cpu", "--scale", help="smoke (CI), cpu (2-core machine), paper (GPUs)"
+    ),
+    out: Path = typer.Option(..., "--out", help="folder of the stages, the report and figures"),
+    world: Path | None = typer.Option(
+        None, "--world", help="WorldConfig YAML of the synthetic street (as topmos simulate)"
+    ),
+    seed: int = typer.Option(0, "--seed", help="seed family of the synthetic worlds"),
+    seeds: int | None = typer.Option(
+        None, "--seeds", help="fine-tuning seeds per cell (default: the scale's, >= 3 at cpu)"
+    ),
+    nuscenes: Path | None = typer.Option(None, "--nuscenes", help="paper scale: nuScenes root"),
+    kitti: Path | None = typer.Option(None, "--kitti", help="paper scale: SemanticKITTI root"),
+    jobs: int = typer.Option(1, "--jobs", help="stages run at the same time"),
+    threads: int = typer.Option(1, "--threads", help="torch threads of each stage"),
+    launcher: str = typer.Option(
+        "local", "--launcher", help="local (processes), slurm (submitit), submitit-local"
+    ),
+    partition: str | None = typer.Option(None, "--partition", help="SLURM partition"),
+    gpus: int = typer.Option(1, "--gpus", help="SLURM: GPUs per training / evaluation job"),
+    cpus: int | None = typer.Option(None, "--cpus", help="SLURM: CPUs per job (default --threads)"),
+    time_min: int = typer.Option(24 * 60, "--time", help="SLURM: time limit per job, minutes"),
+    mem_gb: float | None = typer.Option(None, "--mem", help="SLURM: memory per job, GB"),
+    accelerator: str = typer.Option("auto", "--accelerator", help="local stages: cpu, gpu, auto"),
+    set_: list[str] = typer.Option(
+        [],
+        "--set",
+        help="SECTION.key=value on every stage of a kind (pretrain, finetune, preprocess), "
+        "e.g. finetune.optim.lr=3e-3; reruns exactly the stages it changes",
+    ),
+    redo: list[str] = typer.Option([], "--redo", help="run the stages of this kind again"),
+    step_times: Path | None = typer.Option(
+        None, "--step-times", help="unit costs from benchmarks/reproduce_costs.py (the estimate)"
+    ),
+    dry_run: bool = typer.Option(False, "--dry-run", help="print the plan and its estimate only"),
+) -> None:
+    """Run the paper's experiments: stages keyed by their settings, finished ones skipped,
+    interrupted ones resumed, then DIR/report.md, results.json, results.csv and figures.
+
+    Scales: smoke (every stage on tiny data, minutes), cpu (the synthetic benchmark sized for a
+    2-core machine: `all` about 3 h at --jobs 2 --threads 1), paper (real data with --nuscenes /
+    --kitti, the paper's settings; --dry-run prints the GPU hours given --step-times).
+    """
+    from topmos.config import ConfigError
+    from topmos.config.base import read_yaml_mapping
+    from topmos.extras import MissingExtraError
+    from topmos.reproduce import (
+        ReproduceOptions,
+        SlurmOptions,
+        UnitCosts,
+        expand,
+        format_plan,
+        get_scale,
+        parse_overrides,
+        reproduce,
+    )
+
+    try:
+        sc = get_scale(scale)
+        if step_times is not None:
+            from dataclasses import replace
+
+            sc = replace(sc, costs=UnitCosts.load(step_times))
+        if seeds is not None and seeds < 1:
+            raise ValueError("--seeds must be >= 1")
+        if (world is not None or seed) and not sc.synthetic:
+            raise ValueError("--world and --seed choose a synthetic world: not for --scale paper")
+        if (nuscenes or kitti) and sc.synthetic:
+            raise ValueError("--nuscenes / --kitti are the real roots of --scale paper")
+        opts = ReproduceOptions(
+            experiments=expand(experiments),
+            scale=sc.with_seeds(seeds),
+            out=out,
+            seed=seed,
+            world=read_yaml_mapping(world) if world is not None else None,
+            nuscenes=nuscenes,
+            kitti=kitti,
+            overrides=parse_overrides(set_),
+        )
+        slurm = SlurmOptions(
+            partition=partition, gpus=gpus, cpus=cpus, time_min=time_min, mem_gb=mem_gb
+        )
+        res = reproduce(
+            opts,
+            jobs=jobs,
+            threads=threads,
+            launcher=launcher,
+            accelerator=accelerator,
+            slurm=slurm,
+            dry_run=dry_run,
+            redo_kinds=set(redo),
+            echo=lambda line: typer.echo(line),
+        )
+    except (ValueError, FileNotFoundError, MissingExtraError, ConfigError) as exc:
+        fail(exc)
+    device = "CPU" if sc.synthetic else "GPU"
+    typer.echo(
+        f"plan: {len(res.plan)} stages for {', '.join(opts.experiments)} at scale {sc.name} "
+        f"-> {out}"
+    )
+    typer.echo(format_plan(res.summary, device))
+    if dry_run:
+        return
+    run = res.run
+    assert run is not None
+    typer.echo(
+        f"ran {len(run.ran)} stages, {len(run.skipped)} were done before, "
+        f"{len(run.failed)} failed, {len(run.blocked)} not run; {run.seconds / 60:.1f} min"
+    )
+    for name, err in run.failed.items():
+        typer.echo(f"  failed: {name}: {err}", err=True)
+    if res.published:
+        typer.echo(f"report: {out / 'report.md'}")
+    if not run.ok:
+        raise typer.Exit(1)

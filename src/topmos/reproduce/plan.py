@@ -1,0 +1,533 @@
+"""The paper's experiments as a stage graph: :func:`build_plan` (experiments + scale -> Plan).
+
+Graph (names; each stage's folder is keyed by its settings and inputs, :mod:`~topmos.reproduce.dag`)::
+
+    data/nus ----> preprocess/nus --> pretrain/nus/top ----------> export/nus/top --+
+       |   \\-----------------------> pretrain/nus/<method> ----> export/nus/<m> --+
+       |                                                                           v
+       +------> finetune/<target>/<task>/<init>/f<fraction>/s<seed> --> evaluate/... --> report
+    data/kitti ---^            (init: an export, or none for scratch)               ^
+    data/nus --> cdf/nus, qualitative/nus (the table1 runs' checkpoints) -----------+
+
+Experiments and the cells they read (``Plan.cells``):
+
+* ``table1``: MOS on the source, inits {scratch, TOP, ALSO, 4DOcc, UnO} x the scale's fractions x
+  seeds, both selections; ``iou``: the same runs' conventional IoU (no stages of its own);
+* ``table2``: the source's encoders fine-tuned on the KITTI-like target (stride 5 at 10 Hz);
+* ``table3``: semantic segmentation on the source, mIoU;
+* ``table4``: TOP pre-trained with ``L_overlap`` only (``pretext.use_recon=false``) vs both;
+* ``probe``: every init's encoder frozen under a linear MOS head;
+* ``cdf``: object sizes of the source's test split; ``qualitative``: one test scan, every init.
+
+Paired design: a cell's seed ``s`` sets ``fewshot.seed`` and ``train.seed`` for every init, so
+all inits of a seed see the same labelled subset, validation scenes and test scans.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from pydantic import BaseModel
+
+from topmos.config import FinetuneConfig, PretrainConfig, build, profile_names
+from topmos.data.simulator import WorldConfig
+from topmos.reproduce.dag import Plan, Stage
+from topmos.reproduce.scales import INITS, LABELS, DataScale, FinetuneScale, Scale
+from topmos.reproduce.stages import StepSchedule, strip_volatile
+
+EXPERIMENTS = ("table1", "table2", "table3", "table4", "iou", "cdf", "qualitative", "probe")
+#: nuScenes "val" is the paper's test split; KITTI's "val" is sequence 08
+TEST_SPLIT = {"nus": "val", "kitti": "val"}
+#: keys some branches add to the configs; set when the installed config has them
+GUARDED_FINETUNE = {
+    # the paper's subsets are fractions of the training split; SemanticKITTI's of its scans
+    "nus": (("fewshot.unit", "sequence"), ("fewshot.fraction_of", "train")),
+    "kitti": (("fewshot.unit", "scan"), ("fewshot.fraction_of", "train")),
+}
+SECTIONS = ("pretrain", "finetune", "preprocess")
+
+
+@dataclass
+class ReproduceOptions:
+    """What ``topmos reproduce`` was asked (see the CLI)."""
+
+    experiments: tuple[str, ...]
+    scale: Scale
+    out: Path
+    seed: int = 0  # the synthetic world's seed family
+    world: dict[str, Any] | None = None  # a WorldConfig mapping (``--world FILE``)
+    nuscenes: Path | None = None
+    kitti: Path | None = None
+    overrides: dict[str, list[tuple[str, Any]]] = field(default_factory=dict)
+
+
+def expand(experiments: Iterable[str]) -> tuple[str, ...]:
+    """``all`` -> every experiment; unknown names are an error; order as :data:`EXPERIMENTS`."""
+    asked = set()
+    for e in experiments:
+        if e == "all":
+            asked |= set(EXPERIMENTS)
+        elif e in EXPERIMENTS:
+            asked.add(e)
+        else:
+            raise ValueError(f"unknown experiment {e!r}; choose from {', '.join(EXPERIMENTS)}, all")
+    if not asked:
+        raise ValueError("name at least one experiment (or all)")
+    return tuple(e for e in EXPERIMENTS if e in asked)
+
+
+def has_key(model: type[BaseModel], dotted: str) -> bool:
+    """Whether the config class ``model`` has the nested field ``dotted`` (``a.b.c``)."""
+    cls: Any = model
+    for part in dotted.split("."):
+        fields = getattr(cls, "model_fields", None)
+        if not fields or part not in fields:
+            return False
+        cls = fields[part].annotation
+        args = getattr(cls, "__args__", None)
+        if args:  # Optional[Model] and the like
+            cls = next((a for a in args if hasattr(a, "model_fields")), cls)
+    return True
+
+
+def fmt_fraction(f: float) -> str:
+    return f"f{round(100 * f, 4):g}"
+
+
+class Planner:
+    """Adds the stages of the asked experiments to one :class:`Plan` (module docstring)."""
+
+    def __init__(self, opts: ReproduceOptions) -> None:
+        self.o = opts
+        self.s = opts.scale
+        self.plan = Plan(opts.out)
+        self.cells: dict[str, list[dict[str, Any]]] = {}
+        self.notes: list[str] = []
+        self.pending: list[str] = []  # guarded keys the installed configs do not have yet
+        world = WorldConfig.model_validate(opts.world or {})
+        self.world = world.model_dump(mode="json")
+
+    # --- data ----------------------------------------------------------------------------
+
+    def data(self, which: str) -> str:
+        name = f"data/{which}"
+        if name in self.plan:
+            return name
+        if not self.s.synthetic:
+            root = self.o.nuscenes if which == "nus" else self.o.kitti
+            if root is None:
+                flag = "--nuscenes" if which == "nus" else "--kitti"
+                raise ValueError(f"the paper scale reads real data: give {flag} ROOT")
+            kind = "nuscenes" if which == "nus" else "kitti"
+            self.plan.add(Stage(name, "external", {"path": str(root), "kind": kind}, cost=5.0))
+            return name
+        d = self.s.source if which == "nus" else self.s.target
+        assert d is not None
+        self.plan.add(
+            Stage(name, "simulate", {"simulate": self._simulate(which, d)}, cost=self._sim_cost(d))
+        )
+        return name
+
+    def _simulate(self, which: str, d: DataScale) -> dict[str, Any]:
+        from topmos.data.writers.nuscenes import scene_names
+        from topmos.pipelines.simulate import SimulateConfig
+
+        if which == "nus":
+            version = "v1.0-trainval"
+            names = scene_names(version, d.train + d.test)
+            cfg = SimulateConfig(
+                preset=d.preset,
+                sequences=d.train + d.test,
+                scans=d.scans,
+                seed=self.o.seed,
+                format="nuscenes",
+                keyframes_only=True,
+                names=names,
+                version=version,
+                splits={"train": names[: d.train], "val": names[d.train :]},
+                world=WorldConfig.model_validate(self.world),
+            )
+        else:
+            if d.train != 8 or d.test != 1:
+                raise ValueError("the KITTI-like target has sequences 00-07 (train) and 08 (test)")
+            cfg = SimulateConfig(
+                preset=d.preset,
+                sequences=d.train + d.test,
+                scans=d.scans,
+                seed=self.o.seed + 1,  # another seed family than the source's streets
+                format="kitti",
+                world=WorldConfig.model_validate(self.world),
+            )
+        return cfg.model_dump(mode="json")
+
+    def _sim_cost(self, d: DataScale) -> float:
+        c = self.s.costs
+        n = (d.train + d.test) * d.scans
+        ref = c.reference_rays
+        return _u(c.simulate_scan) * n * d.rays / ref + 5.0
+
+    def _rays(self, which: str) -> float:
+        d = self.s.source if which == "nus" else self.s.target
+        return 1.0 if d is None else d.rays / self.s.costs.reference_rays
+
+    # --- pre-training ------------------------------------------------------------------------
+
+    def pretrain_config(self, method: str, variant: str) -> PretrainConfig:
+        s = self.s
+        ov: list[tuple[str, Any]] = [("method", method), ("train.seed", 0)]
+        if s.pretrain_steps is not None:
+            ov += [("train.max_steps", s.pretrain_steps), ("train.epochs", 10_000)]
+        if s.pretrain_batch is not None:
+            ov.append(("train.batch_size", s.pretrain_batch))
+        ov.append(("data.max_samples", s.pretrain_max_samples))
+        if variant == "top_overlap":
+            ov.append(("pretext.use_recon", False))
+        ov += self.o.overrides.get("pretrain", [])
+        return build("pretrain", s.pretrain_profile, overrides=ov)
+
+    def preprocess(self) -> str:
+        name = "preprocess/nus"
+        if name in self.plan:
+            return name
+        data = self.data("nus")
+        top = self.pretrain_config("top", "top")
+        ov: list[tuple[str, Any]] = [("window", top.data.window.model_dump(mode="json"))]
+        ov += self.o.overrides.get("preprocess", [])
+        cfg = build("preprocess", "paper", overrides=ov)
+        selection = top.data.model_dump(mode="json")
+        keyframes = self._pretrain_keyframes("top")
+        cost = _u(self.s.costs.preprocess_keyframe) * keyframes * self._rays("nus") + 5.0
+        self.plan.add(
+            Stage(
+                name,
+                "preprocess",
+                {"config": cfg.model_dump(mode="json"), "data": selection},
+                {"data": data},
+                cost=cost,
+                units={"keyframes": keyframes},
+            )
+        )
+        return name
+
+    def _pretrain_keyframes(self, method: str) -> int:
+        d = self.s.source
+        if d is None:
+            return 0
+        w = self.pretrain_config(method, method).data.window
+        return d.train * len(w.keyframes(d.scans))
+
+    def export(self, variant: str) -> str:
+        """The export stage of pre-training ``variant`` (a method or ``top_overlap``)."""
+        name = f"export/nus/{variant}"
+        if name in self.plan:
+            return name
+        method = "top" if variant.startswith("top") else variant
+        cfg = self.pretrain_config(method, variant)
+        deps = {"data": self.data("nus")}
+        if method == "top":
+            deps["cache"] = self.preprocess()
+        c = self.s.costs
+        steps = self._pretrain_steps(cfg)
+        step_cost = c.pretrain_step.get(method)
+        cost = _u(step_cost) * steps * self._rays("nus") * (
+            cfg.train.batch_size / c.reference_batch
+        ) + _u(c.pretrain_overhead)
+        pre = f"pretrain/nus/{variant}"
+        self.plan.add(
+            Stage(
+                pre,
+                "pretrain",
+                {"config": strip_volatile(cfg.model_dump(mode="json"))},
+                deps,
+                cost=cost,
+                gpus=1,
+                units={"steps": steps, "samples": steps * cfg.train.batch_size},
+            )
+        )
+        self.plan.add(Stage(name, "export", {}, {"pretrain": pre}, cost=3.0))
+        return name
+
+    def _pretrain_steps(self, cfg: PretrainConfig) -> int:
+        if cfg.train.max_steps > 0:
+            return cfg.train.max_steps
+        kf = self._pretrain_keyframes(cfg.method)
+        if cfg.data.max_samples:
+            kf = min(kf, cfg.data.max_samples)
+        return cfg.train.epochs * math.ceil(max(kf, 1) / cfg.train.batch_size)
+
+    # --- fine-tuning -------------------------------------------------------------------------
+
+    def _fscale(self, target: str, task: str) -> FinetuneScale:
+        if task == "probe":
+            return self.s.probe
+        if task == "semseg":
+            return self.s.semseg
+        return self.s.transfer if target == "kitti" else self.s.mos
+
+    def finetune_config(
+        self, target: str, task: str, fraction: float, seed: int
+    ) -> tuple[FinetuneConfig, FinetuneScale]:
+        fs = self._fscale(target, task)
+        profile = fs.profile
+        ov: list[tuple[str, Any]] = []
+        if profile not in profile_names("finetune"):
+            # the kitti profile lands with the protocol-fidelity branch: its settings by hand
+            self.pending.append(f"finetune profile {profile!r} (paper + batch 2, 300 epochs)")
+            ov += [("train.batch_size", 2), ("train.epochs", 300)]
+            profile = "paper"
+        ov += [
+            ("task", "semseg" if task == "semseg" else "mos"),
+            ("fewshot.fraction", fraction),
+            ("fewshot.seed", seed),
+            ("train.seed", seed),
+        ]
+        for key, value in GUARDED_FINETUNE[target]:
+            if has_key(FinetuneConfig, key):
+                ov.append((key, value))
+            elif f"{key}={value}" not in self.pending:
+                self.pending.append(f"{key}={value}")
+        if fs.batch is not None:
+            ov.append(("train.batch_size", fs.batch))
+        if fs.lr is not None:
+            ov.append(("optim.lr", fs.lr))
+        if fs.pos_weight is not None:
+            ov.append(("loss.pos_weight", fs.pos_weight))
+        if fs.val_max_scans is not None:
+            ov.append(("fewshot.val_max_scans", fs.val_max_scans))
+        ov.append(("fewshot.test_split", TEST_SPLIT[target]))
+        ov += list(fs.overrides)
+        if task == "probe":
+            ov.append(("head.hidden", []))  # a linear head
+        ov += self.o.overrides.get("finetune", [])
+        return build("finetune", profile, overrides=ov), fs
+
+    def evaluate(self, target: str, task: str, init: str, fraction: float, seed: int) -> str:
+        """The evaluate stage of one cell (adding its fine-tuning run)."""
+        tail = f"{target}/{task}/{init}/{fmt_fraction(fraction)}/s{seed}"
+        name = f"evaluate/{tail}"
+        if name in self.plan:
+            return name
+        cfg, fs = self.finetune_config(target, task, fraction, seed)
+        deps = {"data": self.data(target)}
+        if init != "scratch":
+            deps["init"] = self.export(init)
+        scans = self._labelled_scans(target, cfg)
+        steps = fs.schedule.steps(scans, cfg.train.batch_size)
+        if steps is None:
+            steps = cfg.train.epochs * math.ceil(max(scans, 1) / cfg.train.batch_size)
+        c = self.s.costs
+        unit = _u({"probe": c.probe_step, "semseg": c.semseg_step}.get(task, c.finetune_step))
+        vals = (fs.schedule.validations or cfg.train.epochs) + 1
+        val_scans = cfg.fewshot.val_max_scans or 16
+        rays = self._rays(target)
+        eval_scan = _u(c.eval_scan) * rays
+        ft_cost = (
+            unit * steps * rays * cfg.train.batch_size / c.reference_batch
+            + vals * val_scans * eval_scan
+            + _u(c.finetune_overhead)
+        )
+        ft = f"finetune/{tail}"
+        self.plan.add(
+            Stage(
+                ft,
+                "finetune",
+                {
+                    "config": strip_volatile(cfg.model_dump(mode="json")),
+                    "schedule": _schedule_dict(fs.schedule),
+                    "probe": task == "probe",
+                },
+                deps,
+                cost=ft_cost,
+                gpus=1,
+                units={"steps": steps, "labelled_scans": scans, "val_scans": vals * val_scans},
+            )
+        )
+        metrics = list(cfg.selection_metrics)
+        test_scans = fs.test_max_scans or self._test_scans(target)
+        ev_cost = len(metrics) * test_scans * eval_scan * 1.3 + _u(c.eval_overhead)
+        self.plan.add(
+            Stage(
+                name,
+                "evaluate",
+                {
+                    "split": TEST_SPLIT[target],
+                    "max_scans": fs.test_max_scans,
+                    "metrics": metrics,
+                    "task": "semseg" if task == "semseg" else "mos",
+                    "batch_size": 1,
+                },
+                {"data": deps["data"], "finetune": ft},
+                cost=ev_cost,
+                gpus=1,
+                units={"scans": len(metrics) * test_scans},
+            )
+        )
+        return name
+
+    def _labelled_scans(self, target: str, cfg: FinetuneConfig) -> int:
+        d = self.s.source if target == "nus" else self.s.target
+        if d is None:
+            return 1000
+        n_val = max(1, round(cfg.fewshot.val_fraction * d.train))
+        pool = d.train - n_val
+        ref = d.train if getattr(cfg.fewshot, "fraction_of", "pool") == "train" else pool
+        per_seq = len(cfg.data.window.for_inputs().keyframes(d.scans))
+        if getattr(cfg.fewshot, "unit", "sequence") == "scan":
+            return max(1, round(cfg.fewshot.fraction * ref * per_seq))
+        return min(pool, max(1, round(cfg.fewshot.fraction * ref))) * per_seq
+
+    def _test_scans(self, target: str) -> int:
+        d = self.s.source if target == "nus" else self.s.target
+        return 100 if d is None else d.test * d.scans
+
+    def cell(
+        self, experiment: str, target: str, task: str, init: str, fraction: float, seed: int
+    ) -> None:
+        ev = self.evaluate(target, task, init, fraction, seed)
+        self.cells.setdefault(experiment, []).append(
+            {
+                "init": init,
+                "fraction": fraction,
+                "seed": seed,
+                "task": task,
+                "target": target,
+                "evaluate": ev,
+                "finetune": ev.replace("evaluate/", "finetune/", 1),
+            }
+        )
+
+    # --- experiments -------------------------------------------------------------------------
+
+    def add(self, experiment: str) -> None:
+        s = self.s
+        fr = s.fractions
+        if experiment in ("table1", "iou"):
+            fractions = fr["table1"] if experiment == "table1" else fr["iou"]
+            for f in fractions:
+                for seed in s.seeds:
+                    for init in INITS:
+                        self.cell(experiment, "nus", "mos", init, f, seed)
+        elif experiment == "table2":
+            for f in fr["table2"]:
+                for seed in s.seeds_secondary:
+                    for init in INITS:
+                        self.cell(experiment, "kitti", "mos", init, f, seed)
+        elif experiment == "table3":
+            for f in fr["table3"]:
+                for seed in s.seeds_secondary:
+                    for init in INITS:
+                        self.cell(experiment, "nus", "semseg", init, f, seed)
+        elif experiment == "table4":
+            for f in fr["table4"]:
+                for seed in s.seeds:
+                    for init in ("top_overlap", "top"):
+                        self.cell(experiment, "nus", "mos", init, f, seed)
+        elif experiment == "probe":
+            for f in fr["probe"]:
+                for seed in s.seeds_secondary:
+                    for init in INITS:
+                        self.cell(experiment, "nus", "probe", init, f, seed)
+        elif experiment == "cdf":
+            data = self.data("nus")
+            d = s.source
+            scans = 200 if d is None else d.test * d.scans
+            self.plan.add(
+                Stage(
+                    "cdf/nus",
+                    "cdf",
+                    {"split": TEST_SPLIT["nus"]},
+                    {"data": data},
+                    cost=_u(s.costs.read_scan) * scans + 3.0,
+                    units={"scans": scans},
+                )
+            )
+        elif experiment == "qualitative":
+            f, seed = fr["qualitative"][0], s.seeds[0]
+            deps = {"data": self.data("nus")}
+            for init in INITS:
+                ev = self.evaluate("nus", "mos", init, f, seed)
+                deps[init] = ev.replace("evaluate/", "finetune/", 1)
+            self.plan.add(
+                Stage(
+                    "qualitative/nus",
+                    "qualitative",
+                    {
+                        "split": TEST_SPLIT["nus"],
+                        "metric": "iou_wo",
+                        "inits": list(INITS),
+                        "labels": {i: LABELS[i] for i in INITS},
+                        "caption": f"{round(100 * f, 4):g} % labelled, seed {seed}, "
+                        "selected by IoU_w/o",
+                    },
+                    deps,
+                    cost=len(INITS) * 3 * _u(s.costs.eval_scan) + 15.0,
+                )
+            )
+        else:  # pragma: no cover - expand() guards the names
+            raise ValueError(experiment)
+
+    def report(self) -> str:
+        """The report stage, fed by every other stage of the plan."""
+        deps = {s.name: s.name for s in self.plan}
+        self.plan.add(
+            Stage(
+                "report",
+                "report",
+                {
+                    "scale": self.s.name,
+                    "experiments": list(self.o.experiments),
+                    "cells": self.cells,
+                    "labels": LABELS,
+                    "bootstrap": self.s.bootstrap,
+                    "synthetic": self.s.synthetic,
+                    "world_seed": self.o.seed,
+                    "pending": sorted(set(self.pending)),
+                    "overrides": {k: [list(p) for p in v] for k, v in self.o.overrides.items()},
+                },
+                deps,
+                cost=self.s.costs.report if self.s.costs.report is not None else 30.0,
+            )
+        )
+        return "report"
+
+
+def _u(x: float | None) -> float:
+    """A unit cost, NaN when it was not benchmarked (the estimate is then unknown)."""
+    return math.nan if x is None else float(x)
+
+
+def _schedule_dict(s: StepSchedule) -> dict[str, Any]:
+    return {
+        k: getattr(s, k) for k in ("epochs", "min_steps", "max_steps", "validations", "decay_to")
+    }
+
+
+def build_plan(opts: ReproduceOptions) -> tuple[Plan, Planner]:
+    """The plan of ``opts.experiments`` at ``opts.scale`` with the report stage last."""
+    planner = Planner(opts)
+    for experiment in opts.experiments:
+        planner.add(experiment)
+    planner.report()
+    return planner.plan, planner
+
+
+def parse_overrides(items: Iterable[str]) -> dict[str, list[tuple[str, Any]]]:
+    """``--set SECTION.key=value`` (SECTION: pretrain, finetune or preprocess) -> per-section
+    ``(key, value)`` overrides (the value parsed as YAML)."""
+    from topmos.config.base import parse_override
+
+    out: dict[str, list[tuple[str, Any]]] = {}
+    for item in items:
+        key, value = parse_override(item)
+        section, _, rest = key.partition(".")
+        if section not in SECTIONS or not rest:
+            raise ValueError(
+                f"--set {item!r}: the key must start with one of {', '.join(SECTIONS)} "
+                "(e.g. finetune.optim.lr=2e-3)"
+            )
+        out.setdefault(section, []).append((rest, value))
+    return out

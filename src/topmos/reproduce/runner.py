@@ -1,0 +1,500 @@
+"""Running a :class:`~topmos.reproduce.dag.Plan`: local worker processes or submitit jobs.
+
+:func:`run_plan` skips every stage that is done (:func:`~topmos.reproduce.dag.is_done`), writes a
+``spec.json`` for the others and runs each once its inputs are done:
+
+* ``launcher="local"``: ``jobs`` worker processes (spawned; each imports torch once and runs one
+  stage at a time with ``threads`` torch threads, its output going to the stage's ``log.txt``).
+  A worker dies with the runner (Linux ``PR_SET_PDEATHSIG``), so ``kill -9`` of the command
+  leaves no orphan writing into a stage folder; a rerun resumes.
+* ``launcher="slurm"``: one submitit job per stage on SLURM, submitted at once with ``afterok``
+  dependencies on the jobs of its inputs (GPUs, partition, time, CPUs per job as options);
+  ``launcher="submitit-local"``: submitit's local executor (no dependency support, so stages are
+  submitted as their inputs finish; what the tests use).
+
+Every stage runs through :func:`execute_stage` (also the submitit job function): it takes the
+stage's lock, runs the kind's function and writes ``done.json`` last. A stage whose lock another
+process holds is waited for. The progress view prints one line per event (stage started,
+finished, failed) with the counts done / running / left and an ETA from the plan's cost
+estimates, scaled by how long the finished stages really took; ``OUT/progress.json`` holds the
+same numbers for a look from another shell.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import resource
+import shutil
+import sys
+import time
+import traceback
+from collections.abc import Callable
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from topmos.io import atomic_write
+from topmos.reproduce.dag import (
+    DONE,
+    LOG,
+    SPEC,
+    Plan,
+    StageBusy,
+    is_done,
+    read_json,
+    stage_lock,
+    write_done,
+)
+
+LAUNCHERS = ("local", "slurm", "submitit-local")
+
+
+@dataclass
+class SlurmOptions:
+    """Resources of every submitit job (``gpus`` only for stages that use a device)."""
+
+    partition: str | None = None
+    gpus: int = 1
+    cpus: int | None = None
+    time_min: int = 24 * 60
+    mem_gb: float | None = None
+    extra: dict[str, Any] = field(default_factory=dict)  # more sbatch parameters
+
+
+@dataclass
+class RunSummary:
+    """What :func:`run_plan` did: stage names skipped (done before), run, failed (with the
+    error), and the wall time."""
+
+    skipped: list[str] = field(default_factory=list)
+    ran: list[str] = field(default_factory=list)
+    failed: dict[str, str] = field(default_factory=dict)
+    blocked: list[str] = field(default_factory=list)
+    seconds: float = 0.0
+
+    @property
+    def ok(self) -> bool:
+        return not self.failed and not self.blocked
+
+
+# --- the worker side ---------------------------------------------------------------------------
+
+
+def _die_with_parent() -> None:
+    """Ask Linux to kill this process when its parent dies (no-op elsewhere)."""
+    if not sys.platform.startswith("linux"):
+        return
+    try:
+        import ctypes
+        import signal
+
+        libc = ctypes.CDLL("libc.so.6", use_errno=True)
+        libc.prctl(1, signal.SIGKILL)  # PR_SET_PDEATHSIG
+    except OSError:
+        pass
+
+
+def worker_init(threads: int) -> None:
+    """Initializer of a local worker process: die with the runner, ``threads`` torch threads."""
+    _die_with_parent()
+    os.environ.setdefault("OMP_NUM_THREADS", str(threads))
+    import torch
+
+    torch.set_num_threads(threads)
+
+
+def _cpu_seconds() -> float:
+    own = resource.getrusage(resource.RUSAGE_SELF)
+    kids = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return own.ru_utime + own.ru_stime + kids.ru_utime + kids.ru_stime
+
+
+class _Redirect:
+    """Send this process's stdout and stderr (file descriptors 1 and 2) to a log file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+
+    def __enter__(self) -> _Redirect:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        self.fd = os.open(self.path, os.O_WRONLY | os.O_CREAT | os.O_APPEND, 0o644)
+        self.saved = (os.dup(1), os.dup(2))
+        os.dup2(self.fd, 1)
+        os.dup2(self.fd, 2)
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        sys.stdout.flush()
+        sys.stderr.flush()
+        os.dup2(self.saved[0], 1)
+        os.dup2(self.saved[1], 2)
+        for fd in (*self.saved, self.fd):
+            os.close(fd)
+
+
+def execute_stage(
+    folder: str | Path, threads: int = 1, accelerator: str = "auto", redirect: bool = True
+) -> dict[str, Any]:
+    """Run the stage whose ``spec.json`` is in ``folder`` and return its ``done.json``.
+
+    A stage already done (another process finished it) returns at once; StageBusy when another
+    process runs it now. Errors are raised after the traceback is written to ``error.txt``.
+    """
+    from topmos.reproduce.stages import STAGE_KINDS, StageContext
+
+    folder = Path(folder)
+    spec = read_json(folder / SPEC)
+    if spec is None:
+        raise FileNotFoundError(f"{folder}: no readable {SPEC}")
+    with stage_lock(folder):
+        if is_done(folder, spec["key"]):
+            return read_json(folder / DONE) or {}
+        (folder / DONE).unlink(missing_ok=True)
+        (folder / "error.txt").unlink(missing_ok=True)
+        started, t0, c0 = time.time(), time.perf_counter(), _cpu_seconds()
+        ctx = StageContext(
+            folder=folder,
+            name=spec["name"],
+            params=spec["params"],
+            inputs={r: Path(p) for r, p in spec["inputs"].items()},
+            threads=threads,
+            accelerator=accelerator,
+        )
+        try:
+            if redirect:
+                with _Redirect(folder / LOG):
+                    print(f"=== {spec['name']} ({spec['kind']} {spec['key']})", flush=True)
+                    result = STAGE_KINDS[spec["kind"]](ctx)
+            else:
+                result = STAGE_KINDS[spec["kind"]](ctx)
+        except BaseException:
+            atomic_write(folder / "error.txt", traceback.format_exc())
+            raise
+        return write_done(
+            folder,
+            spec,
+            result.outputs,
+            result.info,
+            wall_s=time.perf_counter() - t0,
+            cpu_s=_cpu_seconds() - c0,
+            started=started,
+        )
+
+
+# --- the runner side ---------------------------------------------------------------------------
+
+
+class ProgressView:
+    """One line per event: done / running / left, the ETA, what happened (module docstring)."""
+
+    def __init__(
+        self, plan: Plan, todo: list[str], jobs: int, echo: Callable[[str], None] | None
+    ) -> None:
+        self.plan, self.jobs = plan, max(1, jobs)
+        self.total = len(plan)
+        self.done = len(plan) - len(todo)
+        self.left = set(todo)
+        self.running: dict[str, float] = {}
+        self.estimated = 0.0
+        self.actual = 0.0
+        self.echo = echo
+        self.t0 = time.perf_counter()
+
+    def ratio(self) -> float:
+        """Measured / estimated seconds of the stages finished in this run (1 before any)."""
+        return self.actual / self.estimated if self.estimated > 0 else 1.0
+
+    def eta(self) -> float:
+        r = self.ratio()
+        now = time.perf_counter()
+        rest = sum(self.plan.stages[n].cost * r for n in self.left)
+        rest += sum(
+            max(0.0, self.plan.stages[n].cost * r - (now - t)) for n, t in self.running.items()
+        )
+        return rest / self.jobs
+
+    def line(self, text: str) -> None:
+        eta = self.eta()
+        status = (
+            f"[{self.done}/{self.total} done, {len(self.running)} running, "
+            f"{len(self.left)} waiting; ETA {_hms(eta)}]"
+        )
+        if self.echo is not None:
+            self.echo(f"{status} {text}")
+        atomic_write(
+            self.plan.out / "progress.json",
+            json.dumps(
+                {
+                    "done": self.done,
+                    "running": sorted(self.running),
+                    "waiting": len(self.left),
+                    "total": self.total,
+                    "eta_s": round(eta),
+                    "elapsed_s": round(time.perf_counter() - self.t0),
+                    "estimate_ratio": round(self.ratio(), 3),
+                    "updated": time.time(),
+                },
+                indent=1,
+            ),
+        )
+
+    def start(self, name: str) -> None:
+        self.left.discard(name)
+        self.running[name] = time.perf_counter()
+        self.line(f"start {name}")
+
+    def finish(self, name: str, record: dict[str, Any] | None, error: str | None = None) -> None:
+        t = self.running.pop(name, time.perf_counter())
+        self.left.discard(name)
+        wall = time.perf_counter() - t
+        if error is None:
+            self.done += 1
+            self.estimated += self.plan.stages[name].cost
+            self.actual += float((record or {}).get("wall_s", wall))
+            self.line(f"done  {name} ({wall:.0f} s)")
+        else:
+            self.line(f"FAILED {name}: {error}")
+
+    def block(self, name: str, why: str) -> None:
+        self.left.discard(name)
+        self.line(f"skip  {name}: {why}")
+
+
+def _hms(s: float) -> str:
+    s = int(round(s))
+    return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
+
+
+def prepare(plan: Plan, redo_kinds: set[str] = frozenset()) -> tuple[list[str], list[str]]:
+    """(stages done before, stages to run) in plan order; writes every ``spec.json`` of the
+    latter and ``OUT/plan.json``. ``redo_kinds``: run the stages of these kinds again."""
+    plan.out.mkdir(parents=True, exist_ok=True)
+    atomic_write(plan.out / "plan.json", json.dumps(plan.to_json(), indent=1))
+    done, todo = [], []
+    for stage in plan:
+        folder = plan.folder(stage.name)
+        if stage.kind not in redo_kinds and is_done(folder, plan.key(stage.name)):
+            done.append(stage.name)
+            continue
+        folder.mkdir(parents=True, exist_ok=True)
+        atomic_write(folder / SPEC, json.dumps(plan.spec(stage.name), indent=1))
+        if stage.kind in redo_kinds:
+            (folder / DONE).unlink(missing_ok=True)
+        todo.append(stage.name)
+    return done, todo
+
+
+def run_plan(
+    plan: Plan,
+    jobs: int = 1,
+    threads: int = 1,
+    launcher: str = "local",
+    accelerator: str = "auto",
+    slurm: SlurmOptions | None = None,
+    redo_kinds: set[str] = frozenset(),
+    echo: Callable[[str], None] | None = print,
+    poll_s: float = 1.0,
+) -> RunSummary:
+    """Run every stage of ``plan`` that is not done (module docstring)."""
+    if launcher not in LAUNCHERS:
+        raise ValueError(f"unknown launcher {launcher!r}; choose one of {', '.join(LAUNCHERS)}")
+    if jobs < 1 or threads < 1:
+        raise ValueError(f"--jobs and --threads must be >= 1, got {jobs} and {threads}")
+    t0 = time.perf_counter()
+    done, todo = prepare(plan, redo_kinds)
+    summary = RunSummary(skipped=list(done))
+    view = ProgressView(plan, todo, jobs, echo)
+    if not todo:
+        view.line("every stage is done")
+    elif launcher == "local":
+        _run_local(plan, todo, set(done), jobs, threads, accelerator, view, summary, poll_s)
+    else:
+        cluster = "slurm" if launcher == "slurm" else "local"
+        _run_submitit(plan, todo, set(done), jobs, threads, cluster, slurm, view, summary, poll_s)
+    summary.seconds = time.perf_counter() - t0
+    return summary
+
+
+def _blocked_by(plan: Plan, name: str, failed: set[str]) -> bool:
+    return any(d in failed for d in plan.stages[name].deps.values())
+
+
+def _run_local(
+    plan: Plan,
+    todo: list[str],
+    done: set[str],
+    jobs: int,
+    threads: int,
+    accelerator: str,
+    view: ProgressView,
+    summary: RunSummary,
+    poll_s: float,
+) -> None:
+    import multiprocessing as mp
+
+    waiting = list(todo)
+    running: dict[Future[dict[str, Any]], str] = {}
+    busy: dict[str, float] = {}  # stage -> when to look again (another process holds it)
+    failed: set[str] = set()
+    ctx = mp.get_context("spawn")
+    with ProcessPoolExecutor(
+        jobs, mp_context=ctx, initializer=worker_init, initargs=(threads,)
+    ) as pool:
+        while waiting or running:
+            for name in list(waiting):
+                if _blocked_by(plan, name, failed | set(summary.blocked)):
+                    waiting.remove(name)
+                    summary.blocked.append(name)
+                    view.block(name, "an input failed")
+                    continue
+                if len(running) >= jobs:
+                    break
+                if name in busy and time.perf_counter() < busy[name]:
+                    continue
+                if all(d in done for d in plan.stages[name].deps.values()):
+                    waiting.remove(name)
+                    view.start(name)
+                    fut = pool.submit(execute_stage, str(plan.folder(name)), threads, accelerator)
+                    running[fut] = name
+            if not running:
+                if waiting and not any(
+                    all(d in done for d in plan.stages[n].deps.values()) for n in waiting
+                ):
+                    time.sleep(poll_s)  # only busy stages left: another process runs them
+                continue
+            finished, _ = wait(list(running), timeout=poll_s, return_when=FIRST_COMPLETED)
+            for fut in finished:
+                name = running.pop(fut)
+                try:
+                    record = fut.result()
+                except StageBusy:
+                    view.running.pop(name, None)
+                    busy[name] = time.perf_counter() + 10.0
+                    waiting.append(name)
+                    view.line(f"busy  {name}: another process runs it; waiting for it")
+                    continue
+                except Exception as exc:  # noqa: BLE001 - reported, dependants blocked
+                    failed.add(name)
+                    summary.failed[name] = _one_line(exc)
+                    view.finish(name, None, summary.failed[name] + _log_hint(plan, name))
+                    continue
+                done.add(name)
+                summary.ran.append(name)
+                view.finish(name, record)
+
+
+def _one_line(exc: BaseException) -> str:
+    text = str(exc).strip().splitlines()
+    return f"{type(exc).__name__}: {text[0] if text else ''}"
+
+
+def _log_hint(plan: Plan, name: str) -> str:
+    return f" (see {plan.folder(name) / LOG} and error.txt)"
+
+
+def _run_submitit(
+    plan: Plan,
+    todo: list[str],
+    done: set[str],
+    jobs: int,
+    threads: int,
+    cluster: str,
+    slurm: SlurmOptions | None,
+    view: ProgressView,
+    summary: RunSummary,
+    poll_s: float,
+) -> None:
+    from topmos.extras import require
+
+    submitit = require("submitit", "cluster", "--launcher slurm / submitit-local")
+    slurm = slurm or SlurmOptions()
+    executor = submitit.AutoExecutor(folder=plan.out / "submitit" / "%j", cluster=cluster)
+    eager = cluster == "slurm"  # only SLURM holds jobs until their dependencies succeed
+    jobs_of: dict[str, Any] = {}
+    waiting = list(todo)
+    failed: set[str] = set()
+
+    def submit(name: str) -> None:
+        stage = plan.stages[name]
+        params: dict[str, Any] = {
+            "name": name.replace("/", "_"),
+            "timeout_min": slurm.time_min,
+            "cpus_per_task": slurm.cpus or threads,
+        }
+        if slurm.mem_gb is not None:
+            params["mem_gb"] = slurm.mem_gb
+        if cluster == "slurm":
+            if stage.gpus and slurm.gpus:
+                params["gpus_per_node"] = slurm.gpus
+            if slurm.partition:
+                params["slurm_partition"] = slurm.partition
+            deps = [jobs_of[d].job_id for d in stage.deps.values() if d in jobs_of]
+            extra = dict(slurm.extra)
+            if deps:
+                extra["dependency"] = "afterok:" + ":".join(str(j) for j in deps)
+            params["slurm_additional_parameters"] = extra
+        executor.update_parameters(**params)
+        accelerator = "gpu" if cluster == "slurm" and stage.gpus and slurm.gpus else "auto"
+        jobs_of[name] = executor.submit(execute_stage, str(plan.folder(name)), threads, accelerator)
+        view.start(name)
+        atomic_write(
+            plan.folder(name) / "job.json",
+            json.dumps({"job_id": str(jobs_of[name].job_id), "cluster": cluster}),
+        )
+
+    if eager:
+        for name in waiting:
+            submit(name)
+        waiting = []
+    while waiting or any(n not in done and n not in failed for n in jobs_of):
+        for name in list(waiting):
+            if _blocked_by(plan, name, failed | set(summary.blocked)):
+                waiting.remove(name)
+                summary.blocked.append(name)
+                view.block(name, "an input failed")
+                continue
+            active = sum(1 for n in jobs_of if n not in done and n not in failed)
+            if active >= jobs:
+                break
+            if all(d in done for d in plan.stages[name].deps.values()):
+                waiting.remove(name)
+                submit(name)
+        for name, job in list(jobs_of.items()):
+            if name in done or name in failed or not job.done():
+                continue
+            try:
+                record = job.result()
+            except Exception as exc:  # noqa: BLE001 - reported, dependants cancelled
+                failed.add(name)
+                summary.failed[name] = _one_line(exc)
+                view.finish(name, None, summary.failed[name] + _log_hint(plan, name))
+                for other in plan.dependants([name]):
+                    if other in jobs_of and other not in done:
+                        jobs_of[other].cancel(check=False)
+                        failed.add(other)
+                        summary.blocked.append(other)
+                        view.block(other, "an input failed (job cancelled)")
+                continue
+            done.add(name)
+            summary.ran.append(name)
+            view.finish(name, record)
+        time.sleep(poll_s)
+
+
+def publish(plan: Plan, report_stage: str = "report") -> list[Path]:
+    """Copy the report stage's files (``report.md``, ``results.*``, ``figures/``) to ``OUT``."""
+    folder = plan.folder(report_stage)
+    rec = read_json(folder / DONE)
+    if rec is None:
+        return []
+    copied = []
+    for rel in rec["outputs"].get("report", []):
+        src = folder / rel
+        dst = plan.out / rel
+        dst.parent.mkdir(parents=True, exist_ok=True)
+        shutil.copy2(src, dst)
+        copied.append(dst)
+    return copied

@@ -1,0 +1,330 @@
+"""The three scales of ``topmos reproduce``: sizes, schedules and the cost model behind the plan.
+
+* ``smoke``: every stage kind on tiny data (CI; minutes on 2 cores). Its numbers mean nothing.
+* ``cpu``: the synthetic benchmark sized by measurement for a 2-core machine (``all`` <= 3 h,
+  ``table1`` <= 90 min at ``--jobs 2 --threads 1``; docs/reproduce.md shows the derivation):
+  a nuScenes-like source (32 beams) with far more unlabelled pre-training scenes than labelled
+  ones, a KITTI-like transfer target with a reduced-column 64-beam sensor
+  (``kitti-64-small``), >= 3 fine-tuning seeds per cell.
+* ``paper``: the real datasets (``--nuscenes ROOT --kitti ROOT``) with the paper's profiles,
+  meant for GPUs; ``--dry-run`` prints the plan and, given benchmarked step times
+  (``--step-times FILE``), its GPU hours.
+
+Costs (:class:`UnitCosts`) are seconds of one core of an idle machine (CPU time of a
+single-threaded stage process), measured with ``python benchmarks/reproduce_costs.py``; the
+estimate of a stage is its unit counts (steps, scans, keyframes) times these, scaled by the
+sensor's rays per scan relative to the 32-beam ``nuscenes-small`` preset the units were measured
+on. The runner refines its ETA with the times of the stages it has finished.
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import asdict, dataclass, field, replace
+from pathlib import Path
+from typing import Any
+
+from topmos.data.sensors import get_sensor
+from topmos.reproduce.stages import StepSchedule
+
+#: the pre-training methods of the paper, and the fine-tuning initialisations (scratch first)
+METHODS = ("top", "also", "occ4d", "uno")
+INITS = ("scratch", *METHODS)
+#: display names, as the paper's tables
+LABELS = {
+    "scratch": "No",
+    "top": "TOP",
+    "also": "ALSO",
+    "occ4d": "4DOcc",
+    "uno": "UnO",
+    "top_overlap": "TOP (L_overlap only)",
+}
+
+
+@dataclass(frozen=True)
+class DataScale:
+    """One synthetic dataset: layout, sensor preset, sequences and scans per sequence."""
+
+    format: str  # "nuscenes" (source) or "kitti" (transfer target)
+    preset: str
+    train: int  # training sequences (the validation set is carved from them)
+    test: int  # test sequences (nuScenes "val"; KITTI: sequence 08, always 1)
+    scans: int  # keyframes per sequence (KITTI: 10 Hz scans)
+
+    @property
+    def rays(self) -> int:
+        s = get_sensor(self.preset)
+        return s.n_beams * s.azimuth_steps
+
+
+@dataclass(frozen=True)
+class FinetuneScale:
+    """How one kind of fine-tuning run is set at a scale (on top of its profile)."""
+
+    profile: str
+    schedule: StepSchedule
+    batch: int | None = None
+    lr: float | None = None
+    pos_weight: float | None = None
+    val_max_scans: int | None = None
+    test_max_scans: int | None = None
+    overrides: tuple[tuple[str, Any], ...] = ()
+
+
+@dataclass(frozen=True)
+class UnitCosts:
+    """Seconds per unit on one core of an idle machine (module docstring); ``None``: not
+    benchmarked for this device and profile."""
+
+    source: str
+    simulate_scan: float | None = None  # per scan of the reference sensor
+    preprocess_keyframe: float | None = None
+    pretrain_step: dict[str, float] = field(default_factory=dict)  # method -> s per step
+    pretrain_overhead: float | None = None
+    finetune_step: float | None = None  # MOS, batch 2
+    probe_step: float | None = None  # frozen encoder, linear head
+    semseg_step: float | None = None
+    finetune_overhead: float | None = None
+    eval_scan: float | None = None
+    eval_overhead: float | None = None
+    read_scan: float | None = None  # reading and scoring a scan without a network (cdf)
+    report: float | None = None
+    reference_rays: int = 32 * 272  # nuscenes-small
+    reference_batch: int = 2
+
+    @staticmethod
+    def load(path: str | Path) -> UnitCosts:
+        """A cost table written by ``benchmarks/reproduce_costs.py --json FILE``."""
+        data = json.loads(Path(path).read_text())
+        if not isinstance(data, dict) or "source" not in data:
+            raise ValueError(f"{path}: not a cost table (expected a JSON object with 'source')")
+        known = set(UnitCosts.__dataclass_fields__)
+        unknown = set(data) - known
+        if unknown:
+            raise ValueError(f"{path}: unknown cost entries {sorted(unknown)}")
+        return UnitCosts(**data)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+
+#: CPU costs measured here with `python benchmarks/reproduce_costs.py` (2-core Intel Xeon, CPU
+#: time of single-threaded stage processes, tiny plan, spconv engine; see docs/reproduce.md)
+CPU_COSTS = UnitCosts(
+    source="benchmarks/reproduce_costs.py, 2-core Intel Xeon (CPU time), cpu-small profile",
+    simulate_scan=0.03,
+    preprocess_keyframe=0.55,
+    pretrain_step={"top": 1.85, "also": 0.95, "occ4d": 1.55, "uno": 1.55},
+    pretrain_overhead=8.0,
+    finetune_step=1.2,
+    probe_step=0.5,
+    semseg_step=1.25,
+    finetune_overhead=10.0,
+    eval_scan=0.31,
+    eval_overhead=5.0,
+    read_scan=0.05,
+    report=30.0,
+)
+
+#: the paper profile on a GPU: not benchmarked yet (no GPU so far); --step-times FILE fills it
+GPU_COSTS = UnitCosts(source="not benchmarked: run benchmarks/reproduce_costs.py on a GPU")
+
+
+@dataclass(frozen=True)
+class Scale:
+    """Everything a scale fixes before a run (module docstring)."""
+
+    name: str
+    synthetic: bool
+    source: DataScale | None
+    target: DataScale | None
+    pretrain_profile: str
+    pretrain_steps: int | None  # None: the profile's epochs
+    pretrain_batch: int | None
+    pretrain_max_samples: int | None
+    mos: FinetuneScale
+    transfer: FinetuneScale
+    semseg: FinetuneScale
+    probe: FinetuneScale
+    seeds: tuple[int, ...]
+    seeds_secondary: tuple[int, ...]  # table2, table3 and the probe
+    fractions: dict[str, tuple[float, ...]]
+    bootstrap: int
+    costs: UnitCosts
+    workers_note: str = ""
+
+    def with_seeds(self, n: int | None, base: int = 0) -> Scale:
+        """The scale with ``n`` seeds per cell (None: unchanged), ``base``, ``base + 1``, ..."""
+        if n is None:
+            return self if base == 0 else self._shift(base)
+        seeds = tuple(range(base, base + n))
+        return replace(self, seeds=seeds, seeds_secondary=seeds)
+
+    def _shift(self, base: int) -> Scale:
+        return replace(
+            self,
+            seeds=tuple(s + base for s in self.seeds),
+            seeds_secondary=tuple(s + base for s in self.seeds_secondary),
+        )
+
+
+SMOKE = Scale(
+    name="smoke",
+    synthetic=True,
+    # 4 training scenes (1 validation + 3 pool) of 13 keyframes: one full TOP window each
+    source=DataScale("nuscenes", "nuscenes-small", train=4, test=1, scans=13),
+    # KITTI layout: sequences 00-07 train, 08 test; 28 scans at 10 Hz = 3 keyframes at stride 5
+    target=DataScale("kitti", "kitti-64-small", train=8, test=1, scans=28),
+    pretrain_profile="cpu-small",
+    pretrain_steps=2,
+    pretrain_batch=2,
+    pretrain_max_samples=4,
+    mos=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=1, min_steps=2, max_steps=3, validations=1, decay_to=0.5),
+        batch=2,
+        lr=2e-3,
+        pos_weight=10.0,
+        val_max_scans=2,
+        test_max_scans=3,
+    ),
+    transfer=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=1, min_steps=2, max_steps=2, validations=1, decay_to=0.5),
+        batch=2,
+        lr=2e-3,
+        pos_weight=10.0,
+        val_max_scans=2,
+        test_max_scans=2,
+        overrides=(("data.window.stride", 5),),
+    ),
+    semseg=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=1, min_steps=2, max_steps=2, validations=1, decay_to=0.5),
+        batch=2,
+        lr=2e-3,
+        val_max_scans=2,
+        test_max_scans=2,
+    ),
+    probe=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=1, min_steps=2, max_steps=2, validations=1, decay_to=0.5),
+        batch=2,
+        lr=1e-2,
+        pos_weight=10.0,
+        val_max_scans=2,
+        test_max_scans=2,
+    ),
+    seeds=(0, 1),
+    seeds_secondary=(0,),
+    fractions={
+        "table1": (0.05, 0.5),
+        "table2": (0.5,),
+        "table3": (0.5,),
+        "table4": (0.05,),
+        "iou": (0.05, 0.5),
+        "probe": (0.5,),
+        "qualitative": (0.05,),
+    },
+    bootstrap=200,
+    costs=CPU_COSTS,
+)
+
+CPU = Scale(
+    name="cpu",
+    synthetic=True,
+    # 40 training scenes of 20 keyframes (10 s at 2 Hz): 4 for validation, 2 labelled at 5 %,
+    # all 40 unlabelled for pre-training; 4 test scenes
+    source=DataScale("nuscenes", "nuscenes-small", train=40, test=4, scans=20),
+    # 8 training sequences + 08 of 100 scans at 10 Hz (10 s; 75 keyframes each at stride 5)
+    target=DataScale("kitti", "kitti-64-small", train=8, test=1, scans=100),
+    pretrain_profile="cpu-small",
+    pretrain_steps=250,
+    pretrain_batch=2,
+    pretrain_max_samples=None,
+    mos=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=2, min_steps=60, max_steps=110, validations=4, decay_to=0.5),
+        batch=2,
+        lr=2e-3,
+        pos_weight=10.0,
+        val_max_scans=8,
+        test_max_scans=40,
+    ),
+    transfer=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=1, min_steps=60, max_steps=90, validations=4, decay_to=0.5),
+        batch=2,
+        lr=2e-3,
+        pos_weight=10.0,
+        val_max_scans=8,
+        test_max_scans=30,
+        overrides=(("data.window.stride", 5),),
+    ),
+    semseg=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=2, min_steps=60, max_steps=110, validations=4, decay_to=0.5),
+        batch=2,
+        lr=2e-3,
+        val_max_scans=8,
+        test_max_scans=40,
+    ),
+    probe=FinetuneScale(
+        "cpu-small",
+        StepSchedule(epochs=2, min_steps=60, max_steps=110, validations=4, decay_to=0.5),
+        batch=2,
+        lr=1e-2,
+        pos_weight=10.0,
+        val_max_scans=8,
+        test_max_scans=40,
+    ),
+    seeds=(0, 1, 2),
+    seeds_secondary=(0, 1, 2),
+    fractions={
+        "table1": (0.05, 0.1, 0.2, 0.5),
+        "table2": (0.1, 0.2, 0.5),
+        "table3": (0.1,),
+        "table4": (0.05,),
+        "iou": (0.1, 0.2),
+        "probe": (0.1,),
+        "qualitative": (0.1,),
+    },
+    bootstrap=1000,
+    costs=CPU_COSTS,
+)
+
+PAPER = Scale(
+    name="paper",
+    synthetic=False,
+    source=None,
+    target=None,
+    pretrain_profile="paper",
+    pretrain_steps=None,
+    pretrain_batch=None,
+    pretrain_max_samples=None,
+    mos=FinetuneScale("paper", StepSchedule()),
+    transfer=FinetuneScale("kitti", StepSchedule(), overrides=(("data.window.stride", 5),)),
+    semseg=FinetuneScale("paper", StepSchedule()),
+    probe=FinetuneScale("paper", StepSchedule(), overrides=(("train.epochs", 100),)),
+    seeds=(0, 1, 2),
+    seeds_secondary=(0, 1, 2),
+    fractions={
+        "table1": (0.05, 0.1, 0.2, 0.5),
+        "table2": (0.1, 0.2, 0.5),
+        "table3": (0.1,),
+        "table4": (0.05,),
+        "iou": (0.1, 0.2),
+        "probe": (0.1,),
+        "qualitative": (0.1,),
+    },
+    bootstrap=1000,
+    costs=GPU_COSTS,
+)
+
+SCALES: dict[str, Scale] = {"smoke": SMOKE, "cpu": CPU, "paper": PAPER}
+
+
+def get_scale(name: str) -> Scale:
+    if name not in SCALES:
+        raise ValueError(f"unknown scale {name!r}; choose one of: {', '.join(SCALES)}")
+    return SCALES[name]
