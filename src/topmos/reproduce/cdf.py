@@ -5,7 +5,8 @@ An object is one ground-truth moving object in one scan, its size the number of 
 by size, the two curves are the cumulative share of objects and the cumulative share of the
 points they hold; the paper reads them at 19 points (75.22 % of the objects, 15.49 % of the
 points on nuScenes) and at the smallest 90.06 % of the objects (37.02 % of the points). The ego
-vehicle's share of all moving points is reported beside them (76.72 % on nuScenes). Pure numpy.
+vehicle's share of all moving points is reported beside them (76.72 % on nuScenes). Numpy; the
+objects of a scan are the evaluation's own (:class:`~topmos.evaluation.metrics.MOSMetrics`).
 """
 
 from __future__ import annotations
@@ -15,6 +16,10 @@ from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
+
+from topmos.data.classes import MOS_MOVING
+from topmos.data.scan import Scan
+from topmos.evaluation.metrics import MOSMetrics
 
 #: the sizes and shares the paper reads off its figure (appendix C and Sec. 4)
 PAPER_SIZE = 19
@@ -82,3 +87,32 @@ def point_share_of_smallest(object_sizes: np.ndarray, share: float) -> float:
 def ego_share(moving_ego_points: int, moving_points: int) -> float:
     """The ego vehicle's share of all (labelled) moving points."""
     return moving_ego_points / moving_points if moving_points > 0 else math.nan
+
+
+class ObjectCensus:
+    """Object sizes and moving-point counts gathered over scans (:meth:`add`)."""
+
+    def __init__(self) -> None:
+        self.sizes: list[np.ndarray] = []
+        self.moving_points = self.moving_ego_points = self.scans = 0
+
+    def add(self, scan: Scan) -> None:
+        """Count one labelled scan: its moving objects' sizes as Recall_obj counts them (moving,
+        labelled, non-ego points of each ground-truth moving object) and its moving points."""
+        if scan.mos is None:
+            return
+        m = MOSMetrics()
+        m.update_from_scan(scan, np.zeros(len(scan), bool))
+        self.sizes.append(m.objects()["points"])
+        moving = scan.mos == MOS_MOVING
+        self.moving_points += int(moving.sum())
+        if scan.ego_mask is not None:
+            self.moving_ego_points += int((moving & scan.ego_mask).sum())
+        self.scans += 1
+
+    def object_sizes(self) -> np.ndarray:
+        return np.concatenate(self.sizes) if self.sizes else np.zeros(0, np.int64)
+
+    @property
+    def ego_share(self) -> float:
+        return ego_share(self.moving_ego_points, self.moving_points)

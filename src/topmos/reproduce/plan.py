@@ -36,7 +36,7 @@ from pydantic import BaseModel
 from topmos.config import FinetuneConfig, PretrainConfig, build, profile_names
 from topmos.data.simulator import WorldConfig
 from topmos.reproduce.dag import Plan, Stage
-from topmos.reproduce.scales import INITS, LABELS, DataScale, FinetuneScale, Scale
+from topmos.reproduce.scales import INITS, LABELS, METHODS, DataScale, FinetuneScale, Scale
 from topmos.reproduce.stages import StepSchedule, strip_volatile
 
 EXPERIMENTS = ("table1", "table2", "table3", "table4", "iou", "cdf", "qualitative", "probe")
@@ -187,6 +187,7 @@ class Planner:
         if variant == "top_overlap":
             ov.append(("pretext.use_recon", False))
         ov += self.o.overrides.get("pretrain", [])
+        ov += self.o.overrides.get(f"pretrain.{method}", [])
         return build("pretrain", s.pretrain_profile, overrides=ov)
 
     def preprocess(self) -> str:
@@ -382,7 +383,7 @@ class Planner:
 
     def _test_scans(self, target: str) -> int:
         d = self.s.source if target == "nus" else self.s.target
-        return 100 if d is None else d.test * d.scans
+        return 100 if d is None else d.num_test_scans
 
     def cell(
         self, experiment: str, target: str, task: str, init: str, fraction: float, seed: int
@@ -434,7 +435,7 @@ class Planner:
         elif experiment == "cdf":
             data = self.data("nus")
             d = s.source
-            scans = 200 if d is None else d.test * d.scans
+            scans = 200 if d is None else d.num_test_scans
             self.plan.add(
                 Stage(
                     "cdf/nus",
@@ -516,8 +517,9 @@ def build_plan(opts: ReproduceOptions) -> tuple[Plan, Planner]:
 
 
 def parse_overrides(items: Iterable[str]) -> dict[str, list[tuple[str, Any]]]:
-    """``--set SECTION.key=value`` (SECTION: pretrain, finetune or preprocess) -> per-section
-    ``(key, value)`` overrides (the value parsed as YAML)."""
+    """``--set SECTION.key=value`` (SECTION: pretrain, finetune or preprocess; ``pretrain.<method>``
+    for one method's runs, e.g. ``pretrain.top.pretext.free_ratio=4``, which also sets TOP's
+    ablation) -> per-section ``(key, value)`` overrides (the value parsed as YAML)."""
     from topmos.config.base import parse_override
 
     out: dict[str, list[tuple[str, Any]]] = {}
@@ -527,7 +529,12 @@ def parse_overrides(items: Iterable[str]) -> dict[str, list[tuple[str, Any]]]:
         if section not in SECTIONS or not rest:
             raise ValueError(
                 f"--set {item!r}: the key must start with one of {', '.join(SECTIONS)} "
-                "(e.g. finetune.optim.lr=2e-3)"
+                "(e.g. finetune.optim.lr=2e-3, pretrain.top.pretext.free_ratio=4)"
             )
+        head, _, tail = rest.partition(".")
+        if section == "pretrain" and head in METHODS:
+            if not tail:
+                raise ValueError(f"--set {item!r}: name a setting of the {head} runs")
+            section, rest = f"pretrain.{head}", tail
         out.setdefault(section, []).append((rest, value))
     return out

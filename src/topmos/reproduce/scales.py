@@ -50,6 +50,11 @@ class DataScale:
     train: int  # training sequences (the validation set is carved from them)
     test: int  # test sequences (nuScenes "val"; KITTI: sequence 08, always 1)
     scans: int  # keyframes per sequence (KITTI: 10 Hz scans)
+    test_scans: int | None = None  # test scans when not test * scans (the real KITTI 08)
+
+    @property
+    def num_test_scans(self) -> int:
+        return self.test_scans if self.test_scans is not None else self.test * self.scans
 
     @property
     def rays(self) -> int:
@@ -296,8 +301,11 @@ CPU = Scale(
 PAPER = Scale(
     name="paper",
     synthetic=False,
-    source=None,
-    target=None,
+    # the real datasets' sizes, for the plan's estimate only (the data are read from --nuscenes /
+    # --kitti): nuScenes train 700 scenes of ~40 keyframes (28,130), val 150 (6,019);
+    # SemanticKITTI train 00-07, 09, 10 (19,130 scans), val 08 (4,071 scans)
+    source=DataScale("nuscenes", "nuscenes", train=700, test=150, scans=40),
+    target=DataScale("kitti", "kitti", train=10, test=1, scans=1913, test_scans=4071),
     pretrain_profile="paper",
     pretrain_steps=None,
     pretrain_batch=None,

@@ -492,51 +492,41 @@ def run_cdf(ctx: StageContext) -> StageResult:
     """Object sizes of the moving objects of the test split (every labelled scan) and the ego
     share of the moving points (``params["split"]``)."""
     from topmos.data.registry import open_dataset
-    from topmos.evaluation.metrics import MOSMetrics
     from topmos.reproduce.cdf import (
         PAPER_SIZE,
         PAPER_SMALLEST_SHARE,
-        ego_share,
+        ObjectCensus,
         point_share_of_smallest,
         size_cdf,
     )
 
     p = ctx.params
     ds = open_dataset(ctx.data_root(), p.get("kind"), **p.get("options", {}))
-    sizes: list[np.ndarray] = []
-    moving = moving_ego = scans = 0
+    census = ObjectCensus()
     for seq in ds.sequences(p["split"]):
         for i in range(len(seq)):
-            scan = seq[i]
-            if scan.mos is None:
-                continue
-            m = MOSMetrics()
-            m.update_from_scan(scan, np.zeros(len(scan), bool))
-            sizes.append(m.objects()["points"])
-            mv = scan.mos == 1
-            moving += int(mv.sum())
-            if scan.ego_mask is not None:
-                moving_ego += int((mv & scan.ego_mask).sum())
-            scans += 1
-    all_sizes = np.concatenate(sizes) if sizes else np.zeros(0, np.int64)
-    cdf = size_cdf(all_sizes)
+            census.add(seq[i])
+    sizes = census.object_sizes()
+    cdf = size_cdf(sizes)
     obj_at, pts_at = cdf.at_size(PAPER_SIZE)
-    atomic_write(ctx.folder / "sizes.npy", lambda f: np.save(f, all_sizes))
+    atomic_write(ctx.folder / "sizes.npy", lambda f: np.save(f, sizes))
     atomic_write(ctx.folder / "cdf.json", json.dumps(cdf.to_dict()))
     return StageResult(
         {"sizes": "sizes.npy", "cdf": "cdf.json"},
         {
             "split": p["split"],
-            "scans": scans,
+            "scans": census.scans,
             "objects": cdf.num_objects,
             "object_points": cdf.num_points,
             "object_share_at_19": obj_at,
             "point_share_at_19": pts_at,
-            "point_share_of_smallest_90": point_share_of_smallest(all_sizes, PAPER_SMALLEST_SHARE),
-            "median_size": float(np.median(all_sizes)) if len(all_sizes) else None,
-            "moving_points": moving,
-            "moving_ego_points": moving_ego,
-            "ego_share": _py(np.float64(ego_share(moving_ego, moving))),
+            "point_share_of_smallest_90": _py(
+                np.float64(point_share_of_smallest(sizes, PAPER_SMALLEST_SHARE))
+            ),
+            "median_size": float(np.median(sizes)) if len(sizes) else None,
+            "moving_points": census.moving_points,
+            "moving_ego_points": census.moving_ego_points,
+            "ego_share": _py(np.float64(census.ego_share)),
         },
     )
 
