@@ -26,7 +26,7 @@ from typing import Any
 from topmos.io import atomic_write
 from topmos.reproduce.dag import Plan, is_done, read_json
 from topmos.reproduce.plan import Planner, ReproduceOptions, build_plan, expand, parse_overrides
-from topmos.reproduce.runner import RunSummary, SlurmOptions, publish, run_plan
+from topmos.reproduce.runner import LAUNCHERS, RunSummary, SlurmOptions, publish, run_plan
 from topmos.reproduce.scales import SCALES, Scale, UnitCosts, get_scale
 
 __all__ = [
@@ -164,6 +164,8 @@ def reproduce(
 ) -> ReproduceResult:
     """Plan ``opts`` and (unless ``dry_run``) run what is not done, then publish the report's
     files to ``opts.out``. Returns the plan, its summary and what the run did."""
+    if launcher not in LAUNCHERS:
+        raise ValueError(f"unknown launcher {launcher!r}; choose one of {', '.join(LAUNCHERS)}")
     plan, planner = build_plan(opts)
     summary = describe_plan(plan, planner, jobs)
     result = ReproduceResult(plan, planner, summary)

@@ -31,7 +31,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from topmos.config import FinetuneConfig, PretrainConfig, build, profile_names
 from topmos.data.simulator import WorldConfig
@@ -108,7 +108,13 @@ class Planner:
         self.cells: dict[str, list[dict[str, Any]]] = {}
         self.notes: list[str] = []
         self.pending: list[str] = []  # guarded keys the installed configs do not have yet
-        world = WorldConfig.model_validate(opts.world or {})
+        try:
+            world = WorldConfig.model_validate(opts.world or {})
+        except ValidationError as exc:
+            errors = "; ".join(
+                f"{'.'.join(str(x) for x in e['loc']) or 'world'}: {e['msg']}" for e in exc.errors()
+            )
+            raise ValueError(f"--world: {errors}") from None
         self.world = world.model_dump(mode="json")
 
     # --- data ----------------------------------------------------------------------------

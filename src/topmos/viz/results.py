@@ -109,7 +109,7 @@ def plot_bars(
     names = list(groups)
     inits = list(dict.fromkeys(i for g in groups.values() for i in g))
     width = 0.8 / max(len(inits), 1)
-    fig, ax = plt.subplots(figsize=(max(5.0, 1.6 * len(names) * len(inits) * 0.45 + 2), 4.2))
+    fig, ax = plt.subplots(figsize=(max(6.0, 0.4 * len(names) * len(inits) + 2.0), 4.2))
     for j, init in enumerate(inits):
         xs = np.arange(len(names)) + (j - (len(inits) - 1) / 2) * width
         for x, name in zip(xs, names, strict=True):
