@@ -109,6 +109,8 @@ def reproduce_cmd(
         )
     except (ValueError, FileNotFoundError, MissingExtraError, ConfigError) as exc:
         fail(exc)
+    except KeyboardInterrupt:
+        fail("interrupted; run the same command again to resume", code=130)
     device = "CPU" if sc.synthetic else "GPU"
     typer.echo(
         f"plan: {len(res.plan)} stages for {', '.join(opts.experiments)} at scale {sc.name} "

@@ -788,6 +788,10 @@ def write_report(ctx: Any) -> list[str]:
             + ".",
         ]
     hashes = {role: ctx.record(role)["key"] for role in ctx.inputs}
+    per_stage = {
+        role: {k: ctx.record(role).get(k) for k in ("kind", "key", "wall_s", "cpu_s", "host")}
+        for role in ctx.inputs
+    }
     parts += [
         "",
         "<details><summary>Config hashes (stage keys)</summary>",
@@ -806,6 +810,7 @@ def write_report(ctx: Any) -> list[str]:
         "statistics": stats,
         "cells": res.cells,
         "stage_times": times,
+        "stages": per_stage,
         "runs": runs,
         "machine": mach,
         "versions": vers,

@@ -360,10 +360,8 @@ def _run_local(
                     fut = pool.submit(execute_stage, str(plan.folder(name)), threads, accelerator)
                     running[fut] = name
             if not running:
-                if waiting and not any(
-                    all(d in done for d in plan.stages[n].deps.values()) for n in waiting
-                ):
-                    time.sleep(poll_s)  # only busy stages left: another process runs them
+                if waiting:
+                    time.sleep(poll_s)  # only stages another process runs: look again later
                 continue
             finished, _ = wait(list(running), timeout=poll_s, return_when=FIRST_COMPLETED)
             for fut in finished:
