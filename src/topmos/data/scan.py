@@ -19,6 +19,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from topmos.config.window import Box
 from topmos.data.classes import MOS_MOVING, MOS_STATIC, MOS_UNKNOWN
 
 
@@ -208,12 +209,15 @@ class Sequence(ABC):
 
     Subclasses implement ``__len__`` and ``load(i)``. ``beam_divergence`` (rad) is the sensor's,
     needed by the TOP pre-processing. ``label_space`` names the semantic label space the scans'
-    ``extras`` carry (:mod:`topmos.data.label_spaces`; None: no semantic labels).
+    ``extras`` carry (:mod:`topmos.data.label_spaces`; None: no semantic labels); ``ego_box`` the
+    dataset's ego-vehicle box in the sensor frame (what a window's ``ego_box: auto`` stands for;
+    None: the dataset has none).
     """
 
     name: str = ""
     beam_divergence: float = 0.003
     label_space: str | None = None
+    ego_box: Box | None = None
 
     @abstractmethod
     def __len__(self) -> int: ...

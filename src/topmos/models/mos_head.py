@@ -49,9 +49,20 @@ class MOSNet(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = encoder if isinstance(encoder, SparseUNet4D) else SparseUNet4D(encoder)
-        self.head = MOSHead(self.encoder.config.out_dim, head)
+        head = head or MOSHeadConfig()
+        self.on_final = head.on == "features"
+        in_dim = self.encoder.config.out_dim
+        if not self.on_final:
+            # the TOP authors' head: a fresh layer on the last block, the pre-trained 1x1 final
+            # layer bypassed (frozen, so DDP and the optimiser leave it alone)
+            in_dim = self.encoder.config.channels()[1][7]
+            self.encoder.final.requires_grad_(False)
+        self.head = MOSHead(in_dim, head)
 
     def forward(
         self, points: Tensor, time_index: Tensor, batch_index: Tensor, current_index: Tensor
     ) -> Tensor:
-        return self.head(self.encoder.forward_rows(points, time_index, batch_index, current_index))
+        feats = self.encoder.forward_rows(
+            points, time_index, batch_index, current_index, final=self.on_final
+        )  # (N, d) or (N, p7)
+        return self.head(feats)
