@@ -10,7 +10,7 @@ import pytest
 
 from topmos.reproduce import describe_plan
 from topmos.reproduce.dag import DONE, Plan, Stage, is_done, write_done
-from topmos.reproduce.plan import ReproduceOptions, build_plan, expand, has_key, parse_overrides
+from topmos.reproduce.plan import ReproduceOptions, build_plan, expand, parse_overrides
 from topmos.reproduce.scales import SMOKE, UnitCosts
 from topmos.reproduce.stages import StepSchedule, strip_volatile
 
@@ -226,12 +226,7 @@ def test_step_schedule_by_hand() -> None:
     assert StepSchedule().apply({"train": {"epochs": 7}}, 3) == {"train": {"epochs": 7}}
 
 
-def test_has_key_and_overrides() -> None:
-    from topmos.config import FinetuneConfig
-
-    assert has_key(FinetuneConfig, "fewshot.fraction")
-    assert has_key(FinetuneConfig, "data.window.stride")
-    assert not has_key(FinetuneConfig, "fewshot.no_such_key")
+def test_overrides() -> None:
     assert parse_overrides(["finetune.optim.lr=0.1", "pretrain.train.epochs=3"]) == {
         "finetune": [("optim.lr", 0.1)],
         "pretrain": [("train.epochs", 3)],

@@ -147,3 +147,38 @@ def test_slurm_submission_sets_afterok_dependencies(
     assert cdf["params"]["slurm_additional_parameters"]["dependency"] == f"afterok:{data['job_id']}"
     assert cdf["params"]["slurm_partition"] == "gpu" and cdf["params"]["timeout_min"] == 30
     assert "gpus_per_node" not in cdf["params"]  # the CDF stage uses no device
+
+
+def test_partial_cells_keep_only_seeds_finished_for_every_init() -> None:
+    from topmos.reproduce.runner import partial_cells
+
+    def cell(init: str, fraction: float, seed: int) -> dict[str, Any]:
+        tail = f"{init}/{fraction}/{seed}"
+        return {
+            "init": init,
+            "fraction": fraction,
+            "seed": seed,
+            "evaluate": f"evaluate/{tail}",
+            "finetune": f"finetune/{tail}",
+        }
+
+    cells = {
+        "table1": [cell(i, f, s) for f in (0.05, 0.5) for s in (0, 1) for i in ("scratch", "top")],
+        "table3": [cell(i, 0.1, 0) for i in ("scratch", "top")],
+    }
+    done = {
+        f"{k}/{i}/0.05/{s}"
+        for k in ("evaluate", "finetune")
+        for i in ("scratch", "top")
+        for s in (0, 1)
+    }
+    done |= {"evaluate/scratch/0.5/0", "finetune/scratch/0.5/0", "finetune/top/0.5/0"}
+    done |= {"finetune/scratch/0.1/0", "evaluate/scratch/0.1/0", "evaluate/top/0.1/0"}
+    kept, n_kept, n_all = partial_cells(cells, done)
+    # 5 %: both seeds complete; 50 %: seed 0 lacks TOP's evaluation; table 3: TOP's fine-tuning
+    # record is missing (an evaluation is never counted without its run)
+    assert {(c["fraction"], c["seed"], c["init"]) for c in kept["table1"]} == {
+        (0.05, s, i) for s in (0, 1) for i in ("scratch", "top")
+    }
+    assert "table3" not in kept
+    assert (n_kept, n_all) == (4, 10)

@@ -55,6 +55,13 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
     log.close()
     before = _done(out)
     running = [p for p in (out / "stages").glob("*/*") if not (p / DONE).exists()]
+    # the report of what is finished so far, running nothing
+    partial = subprocess.run(
+        [*_command(out), "--report-only"], capture_output=True, text=True, env=env, timeout=300
+    )
+    partial_report = (out / "report.md").read_text() if (out / "report.md").is_file() else ""
+    partial_results = json.loads((out / "results.json").read_text()) if partial_report else {}
+    assert _done(out) == before, "--report-only ran a stage"
     # 2. the rerun finishes
     t1 = time.perf_counter()
     second = subprocess.run(_command(out), capture_output=True, text=True, env=env, timeout=1800)
@@ -66,6 +73,9 @@ def smoke(tmp_path_factory: pytest.TempPathFactory) -> dict[str, Any]:
         "out": out,
         "before": before,
         "interrupted": running,
+        "partial": partial,
+        "partial_report": partial_report,
+        "partial_results": partial_results,
         "second": second,
         "third": third,
         "seconds": {"first": t1 - t0, "second": t2 - t1, "third": t3 - t2},
@@ -84,6 +94,22 @@ def test_kill_then_rerun_finishes_without_redoing_finished_stages(smoke: dict[st
     after = _done(smoke["out"])
     assert len(after) == len(json.loads((smoke["out"] / "plan.json").read_text()))
     assert all((p / DONE) in after for p in smoke["interrupted"])
+
+
+def test_report_only_writes_a_partial_report_of_the_finished_stages(
+    smoke: dict[str, Any],
+) -> None:
+    partial = smoke["partial"]
+    assert partial.returncode == 0, partial.stdout[-3000:] + partial.stderr[-3000:]
+    assert "(partial: only the finished stages)" in partial.stdout
+    assert "**Partial report**" in smoke["partial_report"]
+    part = smoke["partial_results"]["partial"]
+    assert part["cells_planned"] > part["cells"] and part["stages_left"]
+    # only finished stages feed it: their records are listed, the unfinished ones are not
+    stages = smoke["partial_results"]["stages"]
+    assert "report" not in stages and len(stages) == len(smoke["before"])
+    # the full report of the rerun replaced it
+    assert "**Partial report**" not in (smoke["out"] / "report.md").read_text()
 
 
 def test_third_run_finds_every_stage_done_quickly(smoke: dict[str, Any]) -> None:

@@ -49,9 +49,16 @@ def reproduce_cmd(
         None, "--step-times", help="unit costs from benchmarks/reproduce_costs.py (the estimate)"
     ),
     dry_run: bool = typer.Option(False, "--dry-run", help="print the plan and its estimate only"),
+    report_only: bool = typer.Option(
+        False,
+        "--report-only",
+        help="run nothing: write DIR/report.md and the rest from the stages finished so far "
+        "(labelled partial while stages are left)",
+    ),
 ) -> None:
     """Run the paper's experiments: stages keyed by their settings, finished ones skipped,
-    interrupted ones resumed, then DIR/report.md, results.json, results.csv and figures.
+    interrupted ones resumed, then DIR/report.md, results.json, results.csv and figures
+    (--report-only: from what is finished so far, running nothing).
 
     Scales: smoke (every stage on tiny data, minutes), cpu (the synthetic benchmark sized for a
     2-core machine: `all` about 3 h at --jobs 2 --threads 1), paper (real data with --nuscenes /
@@ -106,6 +113,7 @@ def reproduce_cmd(
             dry_run=dry_run,
             redo_kinds=set(redo),
             echo=lambda line: typer.echo(line),
+            report_only=report_only,
         )
     except (ValueError, FileNotFoundError, MissingExtraError, ConfigError) as exc:
         fail(exc)
@@ -119,6 +127,12 @@ def reproduce_cmd(
     typer.echo(format_plan(res.summary, device))
     if dry_run:
         return
+    partial = " (partial: only the finished stages)" if res.partial else ""
+    if report_only:
+        if not res.published:
+            fail(f"{out}: no stage of this plan has finished yet; nothing to report")
+        typer.echo(f"report: {out / 'report.md'}{partial}")
+        return
     run = res.run
     assert run is not None
     typer.echo(
@@ -128,6 +142,6 @@ def reproduce_cmd(
     for name, err in run.failed.items():
         typer.echo(f"  failed: {name}: {err}", err=True)
     if res.published:
-        typer.echo(f"report: {out / 'report.md'}")
+        typer.echo(f"report: {out / 'report.md'}{partial}")
     if not run.ok:
         raise typer.Exit(1)

@@ -26,7 +26,14 @@ from typing import Any
 from topmos.io import atomic_write
 from topmos.reproduce.dag import Plan, is_done, read_json
 from topmos.reproduce.plan import Planner, ReproduceOptions, build_plan, expand, parse_overrides
-from topmos.reproduce.runner import LAUNCHERS, RunSummary, SlurmOptions, publish, run_plan
+from topmos.reproduce.runner import (
+    LAUNCHERS,
+    RunSummary,
+    SlurmOptions,
+    publish,
+    report_finished,
+    run_plan,
+)
 from topmos.reproduce.scales import SCALES, Scale, UnitCosts, get_scale
 
 __all__ = [
@@ -59,14 +66,13 @@ class KindSummary:
 @dataclass
 class PlanSummary:
     """What ``--dry-run`` prints: per stage kind the stages, how many are done, the estimated
-    seconds left and the work (steps, scans); the critical path; the pending settings."""
+    seconds left and the work (steps, scans); the critical path."""
 
     kinds: list[KindSummary]
     total_s: float  # estimated core- (or GPU-) seconds left
     critical_s: float  # the longest chain of stages left
     jobs: int
     cost_source: str
-    pending: list[str]
 
     @property
     def wall_s(self) -> float:
@@ -102,7 +108,6 @@ def describe_plan(plan: Plan, planner: Planner, jobs: int = 1) -> PlanSummary:
         max(finish.values(), default=0.0),
         jobs,
         planner.s.costs.source,
-        sorted(set(planner.pending)),
     )
 
 
@@ -123,8 +128,6 @@ def format_plan(summary: PlanSummary, device: str = "CPU") -> str:
         f"{hours(summary.wall_s)} of wall time" + (" on an idle machine" if device == "CPU" else "")
     )
     lines.append(f"unit costs: {summary.cost_source}")
-    if summary.pending:
-        lines.append("not applied (the installed configs lack them): " + ", ".join(summary.pending))
     return "\n".join(lines)
 
 
@@ -135,6 +138,7 @@ class ReproduceResult:
     summary: PlanSummary
     run: RunSummary | None = None
     published: list[Path] = field(default_factory=list)
+    partial: bool = False  # the report covers only the finished stages
 
 
 def _log_run(out: Path, entry: dict[str, Any], index: int | None = None) -> int:
@@ -161,15 +165,22 @@ def reproduce(
     dry_run: bool = False,
     redo_kinds: set[str] = frozenset(),
     echo: Any = print,
+    report_only: bool = False,
 ) -> ReproduceResult:
     """Plan ``opts`` and (unless ``dry_run``) run what is not done, then publish the report's
-    files to ``opts.out``. Returns the plan, its summary and what the run did."""
+    files to ``opts.out``; when the report stage could not run (a failed stage), the report of
+    what is finished instead (``report_only``: that alone, running nothing). Returns the plan,
+    its summary and what the run did."""
     if launcher not in LAUNCHERS:
         raise ValueError(f"unknown launcher {launcher!r}; choose one of {', '.join(LAUNCHERS)}")
     plan, planner = build_plan(opts)
     summary = describe_plan(plan, planner, jobs)
     result = ReproduceResult(plan, planner, summary)
     if dry_run:
+        return result
+    if report_only:
+        result.partial = not report_done(plan)
+        result.published = report_finished(plan) if result.partial else publish(plan)
         return result
     opts.out.mkdir(parents=True, exist_ok=True)
     index = _log_run(
@@ -207,4 +218,12 @@ def reproduce(
         index,
     )
     result.published = publish(plan)
+    if not result.published:
+        result.published = report_finished(plan)
+        result.partial = bool(result.published)
     return result
+
+
+def report_done(plan: Plan, report_stage: str = "report") -> bool:
+    """Whether the plan's report stage is finished (under its current key)."""
+    return is_done(plan.folder(report_stage), plan.key(report_stage))

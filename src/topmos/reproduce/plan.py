@@ -31,9 +31,9 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from pydantic import BaseModel, ValidationError
+from pydantic import ValidationError
 
-from topmos.config import FinetuneConfig, PretrainConfig, build, profile_names
+from topmos.config import FinetuneConfig, PretrainConfig, build
 from topmos.data.simulator import WorldConfig
 from topmos.reproduce.dag import Plan, Stage
 from topmos.reproduce.scales import INITS, LABELS, METHODS, DataScale, FinetuneScale, Scale
@@ -42,9 +42,9 @@ from topmos.reproduce.stages import StepSchedule, strip_volatile
 EXPERIMENTS = ("table1", "table2", "table3", "table4", "iou", "cdf", "qualitative", "probe")
 #: nuScenes "val" is the paper's test split; KITTI's "val" is sequence 08
 TEST_SPLIT = {"nus": "val", "kitti": "val"}
-#: keys some branches add to the configs; set when the installed config has them
-GUARDED_FINETUNE = {
-    # the paper's subsets are fractions of the training split; SemanticKITTI's of its scans
+#: the paper's subsets are fractions of the training split: nuScenes' scenes, SemanticKITTI's
+#: scans (its few long sequences; the finetune-kitti profile's choice, set at every scale)
+FEWSHOT_UNIT = {
     "nus": (("fewshot.unit", "sequence"), ("fewshot.fraction_of", "train")),
     "kitti": (("fewshot.unit", "scan"), ("fewshot.fraction_of", "train")),
 }
@@ -80,20 +80,6 @@ def expand(experiments: Iterable[str]) -> tuple[str, ...]:
     return tuple(e for e in EXPERIMENTS if e in asked)
 
 
-def has_key(model: type[BaseModel], dotted: str) -> bool:
-    """Whether the config class ``model`` has the nested field ``dotted`` (``a.b.c``)."""
-    cls: Any = model
-    for part in dotted.split("."):
-        fields = getattr(cls, "model_fields", None)
-        if not fields or part not in fields:
-            return False
-        cls = fields[part].annotation
-        args = getattr(cls, "__args__", None)
-        if args:  # Optional[Model] and the like
-            cls = next((a for a in args if hasattr(a, "model_fields")), cls)
-    return True
-
-
 def fmt_fraction(f: float) -> str:
     return f"f{round(100 * f, 4):g}"
 
@@ -107,7 +93,6 @@ class Planner:
         self.plan = Plan(opts.out)
         self.cells: dict[str, list[dict[str, Any]]] = {}
         self.notes: list[str] = []
-        self.pending: list[str] = []  # guarded keys the installed configs do not have yet
         try:
             world = WorldConfig.model_validate(opts.world or {})
         except ValidationError as exc:
@@ -279,24 +264,13 @@ class Planner:
         self, target: str, task: str, fraction: float, seed: int
     ) -> tuple[FinetuneConfig, FinetuneScale]:
         fs = self._fscale(target, task)
-        profile = fs.profile
-        ov: list[tuple[str, Any]] = []
-        if profile not in profile_names("finetune"):
-            # the kitti profile lands with the protocol-fidelity branch: its settings by hand
-            self.pending.append(f"finetune profile {profile!r} (paper + batch 2, 300 epochs)")
-            ov += [("train.batch_size", 2), ("train.epochs", 300)]
-            profile = "paper"
-        ov += [
+        ov: list[tuple[str, Any]] = [
             ("task", "semseg" if task == "semseg" else "mos"),
             ("fewshot.fraction", fraction),
             ("fewshot.seed", seed),
             ("train.seed", seed),
         ]
-        for key, value in GUARDED_FINETUNE[target]:
-            if has_key(FinetuneConfig, key):
-                ov.append((key, value))
-            elif f"{key}={value}" not in self.pending:
-                self.pending.append(f"{key}={value}")
+        ov += FEWSHOT_UNIT[target]
         if fs.batch is not None:
             ov.append(("train.batch_size", fs.batch))
         if fs.lr is not None:
@@ -310,7 +284,7 @@ class Planner:
         if task == "probe":
             ov.append(("head.hidden", []))  # a linear head
         ov += self.o.overrides.get("finetune", [])
-        return build("finetune", profile, overrides=ov), fs
+        return build("finetune", fs.profile, overrides=ov), fs
 
     def evaluate(self, target: str, task: str, init: str, fraction: float, seed: int) -> str:
         """The evaluate stage of one cell (adding its fine-tuning run)."""
@@ -492,7 +466,6 @@ class Planner:
                     "bootstrap": self.s.bootstrap,
                     "synthetic": self.s.synthetic,
                     "world_seed": self.o.seed,
-                    "pending": sorted(set(self.pending)),
                     "overrides": {k: [list(p) for p in v] for k, v in self.o.overrides.items()},
                 },
                 deps,

@@ -659,6 +659,16 @@ def write_report(ctx: Any) -> list[str]:
         )
     else:
         parts.append("Real datasets; the paper's numbers are in their own, labelled column.")
+    if p.get("partial"):
+        part = p["partial"]
+        parts += [
+            "",
+            f"**Partial report**: {part['cells']} of the {part['cells_planned']} planned table "
+            "entries (an init, fraction and seed of a table) are in it; a seed counts once every "
+            "init of its cell has finished, so the differences stay paired. "
+            f"{len(part['stages_left'])} stages are not finished: run the same command again to "
+            "finish them, and the report is rewritten in full.",
+        ]
     if p["scale"] == "smoke":
         parts += [
             "",
@@ -772,14 +782,6 @@ def write_report(ctx: Any) -> list[str]:
     )
     parts.append("")
     parts.append("Versions: " + ", ".join(f"{k} {v}" for k, v in vers.items()) + ".")
-    if p.get("pending"):
-        parts += [
-            "",
-            "Settings not available in this checkout's configs (they land with other "
-            "branches) and therefore not applied: "
-            + ", ".join(f"`{x}`" for x in p["pending"])
-            + ".",
-        ]
     if any(p.get("overrides", {}).values()):
         parts += [
             "",
@@ -811,11 +813,11 @@ def write_report(ctx: Any) -> list[str]:
         "cells": res.cells,
         "stage_times": times,
         "stages": per_stage,
+        "partial": p.get("partial"),
         "runs": runs,
         "machine": mach,
         "versions": vers,
         "stage_keys": hashes,
-        "pending_settings": p.get("pending", []),
         "overrides": p.get("overrides", {}),
     }
     atomic_write(folder / "results.json", json.dumps(_clean(results), indent=1, allow_nan=False))

@@ -488,11 +488,67 @@ def publish(plan: Plan, report_stage: str = "report") -> list[Path]:
     rec = read_json(folder / DONE)
     if rec is None:
         return []
+    return copy_report(plan.out, folder, rec["outputs"].get("report", []))
+
+
+def copy_report(out: Path, folder: Path, files: list[str]) -> list[Path]:
+    """Copy the report ``files`` (relative to ``folder``) to ``out``; old figures go first."""
+    shutil.rmtree(out / "figures", ignore_errors=True)
     copied = []
-    for rel in rec["outputs"].get("report", []):
+    for rel in files:
         src = folder / rel
-        dst = plan.out / rel
+        dst = out / rel
         dst.parent.mkdir(parents=True, exist_ok=True)
         shutil.copy2(src, dst)
         copied.append(dst)
     return copied
+
+
+#: the folder of the report of what is finished (``OUT/stages/report/partial``)
+PARTIAL = "partial"
+
+
+def partial_cells(
+    cells: dict[str, list[dict[str, Any]]], done: set[str]
+) -> tuple[dict[str, list[dict[str, Any]]], int, int]:
+    """The ``cells`` whose seed is finished for every init of its experiment and fraction (so
+    the paired statistics stay paired), the number kept and the number planned."""
+    kept: dict[str, list[dict[str, Any]]] = {}
+    n_kept = n_all = 0
+    for experiment, cs in cells.items():
+        groups: dict[tuple[float, int], list[dict[str, Any]]] = {}
+        for c in cs:
+            groups.setdefault((c["fraction"], c["seed"]), []).append(c)
+        n_all += len(cs)
+        for group in groups.values():
+            if all(c["evaluate"] in done and c["finetune"] in done for c in group):
+                kept.setdefault(experiment, []).extend(group)
+                n_kept += len(group)
+    return kept, n_kept, n_all
+
+
+def report_finished(plan: Plan, report_stage: str = "report") -> list[Path]:
+    """The report of what is finished (a run cut short, a failed stage, a session that ends):
+    the report stage run on the finished stages only, with the cells whose seeds are complete
+    across inits, labelled partial, copied to ``OUT``. Nothing when no cell is finished."""
+    from topmos.reproduce.stages import StageContext, run_report
+
+    stage = plan.stages[report_stage]
+    done = {n for n in stage.deps.values() if is_done(plan.folder(n), plan.key(n))}
+    cells, n_kept, n_all = partial_cells(stage.params.get("cells", {}), done)
+    if not done:
+        return []
+    left = sorted(set(stage.deps.values()) - done)
+    params = {
+        **stage.params,
+        "cells": cells,
+        "partial": {"cells": n_kept, "cells_planned": n_all, "stages_left": left},
+    }
+    folder = plan.folder(report_stage).parent / PARTIAL
+    if folder.exists():
+        shutil.rmtree(folder)
+    folder.mkdir(parents=True)
+    inputs = {role: plan.folder(n) for role, n in stage.deps.items() if n in done}
+    ctx = StageContext(folder, report_stage, params, inputs)
+    res = run_report(ctx)
+    return copy_report(plan.out, folder, res.outputs["report"])
