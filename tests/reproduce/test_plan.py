@@ -235,3 +235,43 @@ def test_overrides() -> None:
         parse_overrides(["optim.lr=0.1"])
     with pytest.raises(ValueError, match="unknown experiment"):
         expand(["table9"])
+
+
+def test_one_experiment_alone_shares_the_stages_of_all(tmp_path: Path) -> None:
+    # `table1` run alone, then `all` (or the other way round) finds table1's stages done
+    alone, every = keys(tmp_path, ("table1",)), keys(tmp_path)
+    assert set(alone) - {"report"} < set(every)
+    assert all(alone[n] == every[n] for n in alone if n != "report")
+    assert alone["report"] != every["report"]
+
+
+def test_cells_follow_the_protocol_and_pair_the_inits(tmp_path: Path) -> None:
+    from topmos.reproduce.scales import CPU
+
+    plan, planner = build_plan(ReproduceOptions(expand(["all"]), CPU, tmp_path))
+    cfg = {s.name: s.params["config"] for s in plan if s.kind == "finetune"}
+    nus, kitti = cfg["finetune/nus/mos/top/f10/s1"], cfg["finetune/kitti/mos/top/f10/s1"]
+    assert (nus["fewshot"]["unit"], nus["fewshot"]["fraction_of"]) == ("sequence", "train")
+    assert (kitti["fewshot"]["unit"], kitti["fewshot"]["fraction_of"]) == ("scan", "train")
+    assert kitti["data"]["window"]["stride"] == 5 and kitti["data"]["window"]["full_window"]
+    assert cfg["finetune/nus/semseg/uno/f10/s2"]["task"] == "semseg"
+    # paired design: one cell and seed, the same settings (so the same subset) for every init
+    for tail in ("nus/mos/{}/f5/s2", "kitti/mos/{}/f20/s0", "nus/semseg/{}/f10/s1"):
+        runs = [cfg["finetune/" + tail.format(i)] for i in ("scratch", "top", "also", "uno")]
+        assert all(r == runs[0] for r in runs) and runs[0]["fewshot"]["seed"] == int(tail[-1])
+    assert cfg["finetune/nus/mos/top/f5/s0"] != cfg["finetune/nus/mos/top/f5/s1"]
+
+
+def test_paper_scale_transfer_takes_the_kitti_profile(tmp_path: Path) -> None:
+    from topmos.config import build
+    from topmos.reproduce.scales import PAPER
+
+    opts = ReproduceOptions(
+        expand(["table2"]), PAPER, tmp_path, nuscenes=tmp_path / "n", kitti=tmp_path / "k"
+    )
+    plan, _ = build_plan(opts)
+    got = plan.stages["finetune/kitti/mos/top/f10/s0"].params["config"]
+    want = build("finetune", "kitti").model_dump(mode="json")
+    assert got["train"]["epochs"] == want["train"]["epochs"] == 300
+    assert got["train"]["batch_size"] == want["train"]["batch_size"] == 2
+    assert got["fewshot"]["unit"] == "scan" and got["data"]["window"]["stride"] == 5
