@@ -110,3 +110,6 @@ def test_one_line_errors(tmp_path) -> None:
     assert bad.exit_code == 1 and "moving_vehicles_per_100m" in bad.output
     bad = runner.invoke(app, ["reproduce", "all", "--scale", "smoke", *out, "--launcher", "pbs"])
     assert bad.exit_code == 1 and "unknown launcher" in bad.output
+    empty = runner.invoke(app, ["reproduce", "all", "--scale", "smoke", *out, "--report-only"])
+    assert empty.exit_code == 1 and "no stage of this plan has finished yet" in empty.output
+    assert not (tmp_path / "r" / "report.md").exists()

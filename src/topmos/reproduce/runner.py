@@ -535,9 +535,9 @@ def report_finished(plan: Plan, report_stage: str = "report") -> list[Path]:
 
     stage = plan.stages[report_stage]
     done = {n for n in stage.deps.values() if is_done(plan.folder(n), plan.key(n))}
-    cells, n_kept, n_all = partial_cells(stage.params.get("cells", {}), done)
     if not done:
         return []
+    cells, n_kept, n_all = partial_cells(stage.params.get("cells", {}), done)
     left = sorted(set(stage.deps.values()) - done)
     params = {
         **stage.params,
