@@ -822,7 +822,7 @@ def _run_ddp(ctx: Context, method: str) -> tuple[str, dict[str, Any]]:
     print(proc.stdout[-20000:])
     print(proc.stderr[-20000:], file=sys.stderr)
     expect(proc.returncode == 0, f"exit {proc.returncode}: {proc.stderr.strip()[-300:]}")
-    ck = torch.load(out / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(out / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
     expect(ck["global_step"] == 5, f"{ck['global_step']} steps, expected 5")
     finite = all(bool(torch.isfinite(v.float()).all()) for v in ck["state_dict"].values())
     expect(finite, "non-finite weights")

@@ -5,9 +5,12 @@ from __future__ import annotations
 import importlib
 from types import ModuleType
 
+from topmos.errors import UserError
 
-class MissingExtraError(ImportError):
-    """An optional dependency is not installed; the message names the pip extra to install."""
+
+class MissingExtraError(ImportError, UserError):
+    """An optional dependency is not installed; the message names the pip extra to install (a
+    :class:`~topmos.errors.UserError`: the CLI prints it as one line)."""
 
 
 def require(module: str, extra: str, purpose: str) -> ModuleType:

@@ -31,6 +31,7 @@ from topmos.evaluation.semseg_predictions import (
 )
 from topmos.mos.checkpoint import InitError, encoder_weights, load_finetuned, load_mos_checkpoint
 from topmos.mos.semseg_evaluate import evaluate_semseg_model
+from topmos.mos.torchfile import save
 from topmos.training.semseg_module import SemsegModule
 
 runner = CliRunner()
@@ -164,10 +165,10 @@ def test_cropped_model_fills_its_files_and_the_devkit_scores_the_files(
     """A model that sees only part of each scan: topmos's report counts the unseen points as
     misses; the submission files need a class everywhere (nearest predicted point), and their
     score, reported beside, is what the devkit computes."""
-    obj = torch.load(semseg_run / "ckpt" / "best_miou.ckpt", map_location="cpu", weights_only=False)
+    obj = torch.load(semseg_run / "ckpt" / "best_miou.ckpt", map_location="cpu", weights_only=True)
     obj["hyper_parameters"]["config"]["data"]["window"]["crop"] = [[-15, 15], [-15, 15], [-3, 3]]
     ckpt = tmp_path / "cropped.ckpt"
-    torch.save(obj, ckpt)
+    save(obj, ckpt)  # an edited checkpoint gets a new content checksum (or it is refused)
     out = tmp_path / "eval"
     res = runner.invoke(
         app, ["evaluate", str(ckpt), str(nus_semseg), "--out", str(out), "--write-predictions"]

@@ -83,7 +83,7 @@ def test_resume_continues_the_step_count(one_epoch_run, tiny_dataset, tmp_path):
     more = cfg.model_copy(update={"train": cfg.train.model_copy(update={"epochs": 2})})
     res2 = run_pretrain(more, root, cache, run, resume=True, accelerator="cpu")
     assert res2.global_step == 2 * res.global_step and res2.epochs_done == 2
-    ck = torch.load(run / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(run / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
     assert ck["global_step"] == 6 and ck["epoch"] == 1
     # the scheduler went on from where it stopped (step 6 of 6: cosine end = lr_min)
     sched = ck["lr_schedulers"][0]
@@ -98,7 +98,7 @@ def test_export_round_trips_the_encoder(one_epoch_run, tmp_path):
     assert obj["config"]["plan"] == "tiny" and obj["source"]["method"] == "top"
     assert not any(k.startswith("task.") or k.startswith("decoder") for k in obj["state_dict"])
     enc = load_encoder(path)
-    ck = torch.load(out / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(out / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
     module = PretrainModule(ck["hyper_parameters"]["config"])
     module.load_state_dict(ck["state_dict"])
     ref = module.encoder.state_dict()
@@ -147,11 +147,11 @@ def test_same_seed_same_weights(tiny_dataset, tmp_path):
     for name in ("a", "b"):
         run_pretrain(cfg, root, cache, tmp_path / name, accelerator="cpu")
         ck = torch.load(
-            tmp_path / name / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False
+            tmp_path / name / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True
         )
         states.append(ck["state_dict"])
     assert all(torch.equal(states[0][k], states[1][k]) for k in states[0])
     other = build("pretrain", "cpu-small", overrides=[*TINY, "train.max_steps=2", "train.seed=1"])
     run_pretrain(other, root, cache, tmp_path / "c", accelerator="cpu")
-    ck = torch.load(tmp_path / "c" / "ckpt" / "last.ckpt", map_location="cpu", weights_only=False)
+    ck = torch.load(tmp_path / "c" / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
     assert not all(torch.equal(states[0][k], ck["state_dict"][k]) for k in states[0])

@@ -2,23 +2,38 @@
 
 from __future__ import annotations
 
+import os
 from pathlib import Path
 from typing import Any
 
 import typer
-from rich.console import Console
 
 from topmos.cli.app import (
     alias,
     app,
+    console,
     data_options,
     device_of,
-    fail,
     reader_options,
     typed,
+    usage,
     warn_paper_on_cpu,
 )
-from topmos.config import PAPER_FRACTIONS, ConfigError, FinetuneConfig, build
+from topmos.config import PAPER_FRACTIONS, FinetuneConfig, build
+
+#: help of --threads (the measurement behind the default: docs/reliability.md)
+THREADS_HELP = (
+    "CPU threads for the network (default: the checkpoint's train.cpu_threads, else 1: the "
+    "robust choice on a loaded machine, docs/reliability.md)"
+)
+
+
+def _passive_openmp() -> None:
+    """OpenMP threads that sleep instead of spinning while they wait (unless the user chose):
+    beside other CPU load, 2 threads with OpenMP's default waiting were 9-16x slower than 1
+    thread, 2 passive ones within 1.6x of the best choice (docs/reliability.md). Only effective
+    before torch is imported, which the commands do after this."""
+    os.environ.setdefault("OMP_WAIT_POLICY", "PASSIVE")
 
 
 @app.command("finetune")
@@ -58,6 +73,11 @@ def finetune(
     num_nodes: int = typer.Option(1, "--num-nodes", help="nodes (multi-node DDP)"),
     accelerator: str = typer.Option("auto", "--accelerator", help="cpu | gpu | auto"),
     resume: bool = typer.Option(False, "--resume", help="continue from RUN_DIR/ckpt/last.ckpt"),
+    resume_from: Path | None = typer.Option(
+        None,
+        "--resume-from",
+        help="continue from this checkpoint of the run (e.g. RUN_DIR/ckpt/best_iou_wo.ckpt)",
+    ),
     no_test: bool = typer.Option(False, "--no-test", help="skip the test-split evaluation"),
     print_config: bool = typer.Option(
         False, "--print-config", help="print the resolved config and exit"
@@ -80,54 +100,48 @@ def finetune(
         *data_options(option),
         *typed(task=task, fewshot__fraction=fraction, fewshot__seed=seed, train__seed=seed),
     ]
-    try:
-        cfg: FinetuneConfig = build("finetune", profile, config, items)
-    except (ConfigError, ValueError) as exc:
-        raise typer.BadParameter(str(exc)) from exc
+    cfg: FinetuneConfig = build("finetune", profile, config, items)
     if print_config:
         typer.echo(cfg.to_yaml())
         raise typer.Exit()
     warn_paper_on_cpu(profile, accelerator)
-    console = Console()
+    out_console = console()
     if cfg.fewshot.fraction not in PAPER_FRACTIONS:
-        console.print(
+        out_console.print(
             f"[yellow]note: fraction {cfg.fewshot.fraction:g} is not one of the paper's "
             f"{', '.join(f'{f:g}' for f in PAPER_FRACTIONS)}[/yellow]"
         )
-    try:
-        result = run_finetune(
-            cfg,
-            data,
-            out,
-            init=init,
-            resume=resume,
-            test=not no_test,
-            devices=devices,
-            num_nodes=num_nodes,
-            accelerator=accelerator,
-            console=console,
-        )
-    except (FileExistsError, FileNotFoundError, RuntimeError, ValueError) as exc:
-        fail(exc)  # also InitError, DatasetError: ValueErrors naming the file
+    result = run_finetune(
+        cfg,
+        data,
+        out,
+        init=init,
+        resume=resume_from if resume_from is not None else resume,
+        test=not no_test,
+        devices=devices,
+        num_nodes=num_nodes,
+        accelerator=accelerator,
+        console=out_console,
+    )
     if not result.is_global_zero:
         return
     for m, info in result.selection.items():
-        console.print(
+        out_console.print(
             f"best {m}: {format_percent(info['value'])} % (validation) at epoch {info['epoch']}, "
             f"step {info['step']} -> {info['path']}"
         )
     if result.test and result.task == "semseg":
         for m, r in result.test.items():
-            console.print(r.table(title=f"best {m}, test split {result.test_split!r}"))
+            out_console.print(r.table(title=f"best {m}, test split {result.test_split!r}"))
     elif result.test:
         names = {m: f"best {m}" for m in result.test}
-        console.print(
+        out_console.print(
             comparison_table(
                 {names[m]: r for m, r in result.test.items()},
                 title=f"test split {result.test_split!r} [%]",
             )
         )
-    console.print(f"run folder: {result.run_dir} (summary.json)")
+    out_console.print(f"run folder: {result.run_dir} (summary.json)")
     best = next(iter(result.best.values()), None) if result.best else None
     if best is not None:
         typer.echo(f"next: topmos evaluate {best} {data} --out eval/ --pictures 4")
@@ -172,52 +186,52 @@ def evaluate(
         "of each sequence get the history they have); default: as the checkpoint's "
         "data.window.full_window",
     ),
+    threads: int | None = typer.Option(None, "--threads", min=1, help=THREADS_HELP),
 ) -> None:
     """Recall_obj, IoU_w/o and IoU of a fine-tuned checkpoint on a dataset split (a semseg
     checkpoint: per-class IoU and mIoU, and the confusion matrix)."""
+    _passive_openmp()
     from topmos.pipelines.evaluate import evaluate_checkpoint
 
-    console = Console()
+    out_console = console()
     if out is None and (write_predictions or pictures > 0):
-        raise typer.BadParameter("--write-predictions and --pictures need --out")
-    try:
-        res = evaluate_checkpoint(
-            checkpoint,
-            data,
-            split=split,
-            out_dir=out,
-            write_predictions=write_predictions,
-            pictures=pictures,
-            batch_size=batch_size,
-            num_workers=num_workers,
-            device=device_of(alias(accelerator, device, "--accelerator", "--device", "auto")),
-            max_scans=max_scans,
-            console=console,
-            all_scans=all_scans,
-            options=reader_options(option),
-        )
-    except (FileNotFoundError, RuntimeError, ValueError) as exc:
-        fail(exc)  # also InitError, DatasetError: ValueErrors naming the file
-    console.print(res.report.table(title=f"{checkpoint.name} on {data}, split {res.split!r}"))
+        usage("--write-predictions and --pictures need --out")
+    res = evaluate_checkpoint(
+        checkpoint,
+        data,
+        split=split,
+        out_dir=out,
+        write_predictions=write_predictions,
+        pictures=pictures,
+        batch_size=batch_size,
+        num_workers=num_workers,
+        device=device_of(alias(accelerator, device, "--accelerator", "--device", "auto")),
+        max_scans=max_scans,
+        console=out_console,
+        all_scans=all_scans,
+        threads=threads,
+        options=reader_options(option),
+    )
+    out_console.print(res.report.table(title=f"{checkpoint.name} on {data}, split {res.split!r}"))
     if res.excluded_scans:
-        console.print(f"{res.excluded_scans} scans not evaluated: {res.excluded_reason}")
-    console.print(
+        out_console.print(f"{res.excluded_scans} scans not evaluated: {res.excluded_reason}")
+    out_console.print(
         f"{res.num_scans} scans in {res.seconds:.1f} s ({res.num_scans / max(res.seconds, 1e-9):.2f}"
         " scans/s)"
     )
     if res.json_path is not None:
-        console.print(f"metrics: {res.json_path}")
+        out_console.print(f"metrics: {res.json_path}")
     if res.confusion_path is not None:
-        console.print(f"confusion matrix: {res.confusion_path}")
+        out_console.print(f"confusion matrix: {res.confusion_path}")
     if res.predictions and out is not None:
-        console.print(f"predictions: {len(res.predictions)} files under {out / 'predictions'}")
+        out_console.print(f"predictions: {len(res.predictions)} files under {out / 'predictions'}")
     if res.submission is not None:
-        console.print(
+        out_console.print(
             f"prediction files (every point filled with a class), split {res.prediction_split!r}:"
             f" mIoU {100 * res.submission.miou:.2f} % (what the official evaluator computes)"
         )
     for p in res.pictures:
-        console.print(f"picture: {p}")
+        out_console.print(f"picture: {p}")
 
 
 @app.command("predict")
@@ -242,38 +256,41 @@ def predict(
     accelerator: str = typer.Option("auto", "--accelerator", help="cpu | gpu | auto"),
     device: str | None = typer.Option(None, "--device", hidden=True, help="old --accelerator"),
     option: list[str] | None = typer.Option(None, "--option", "-o", help="reader KEY=VALUE"),
+    threads: int | None = typer.Option(None, "--threads", min=1, help=THREADS_HELP),
 ) -> None:
     """Moving masks for your own scans: writes <scan folder>/predictions/<scan>.npy.
 
     Each .npy holds one int8 per input point: 1 moving, 0 static, -1 not predicted (outside the
     model's crop or within its min_range). A semseg checkpoint writes <scan folder>/semseg/<scan>.npy
-    instead: one uint8 class id per point (0 not predicted), named in semseg/classes.json.
+    instead: one uint8 class id per point (0 not predicted), named in semseg/classes.json. Two
+    scans with the same name (x.bin and x.pcd) are refused: their outputs would be the same file.
     """
+    _passive_openmp()
     from topmos.cli.own import odometry_lines
-    from topmos.extras import MissingExtraError
     from topmos.pipelines.evaluate import predict_folder
 
-    console = Console()
+    out_console = console()
     kiss_icp = poses == "kiss-icp"
     options: dict[str, Any] = reader_options(option)
     if poses is not None and not kiss_icp:
         options["poses"] = Path(poses)
-    try:
-        res = predict_folder(
-            checkpoint,
-            scans_dir,
-            batch_size=batch_size,
-            device=device_of(alias(accelerator, device, "--accelerator", "--device", "auto")),
-            console=console,
-            estimate_poses=kiss_icp,
-            out_dir=out,
-            **options,
-        )
-    except (FileNotFoundError, MissingExtraError, RuntimeError, ValueError) as exc:
-        fail(exc)  # also InitError, DatasetError, OdometryError: ValueErrors naming the file
+    res = predict_folder(
+        checkpoint,
+        scans_dir,
+        batch_size=batch_size,
+        device=device_of(alias(accelerator, device, "--accelerator", "--device", "auto")),
+        console=out_console,
+        estimate_poses=kiss_icp,
+        threads=threads,
+        out_dir=out,
+        **options,
+    )
     for line in odometry_lines(res.odometry) if res.odometry is not None else []:
-        console.print(line)
+        out_console.print(line)
     folders = sorted({str(p.parent) for p in res.paths})
     what = "class-id files" if res.task == "semseg" else "masks"
-    console.print(f"wrote {len(res.paths)} {what} to {', '.join(folders)}")
-    console.print(f"{res.num_scans} scans in {res.seconds:.1f} s: {res.scans_per_s:.2f} scans/s")
+    out_console.print(f"wrote {len(res.paths)} {what} to {', '.join(folders)}")
+    out_console.print(
+        f"{res.num_scans} scans in {res.seconds:.1f} s: {res.scans_per_s:.2f} scans/s "
+        f"({res.threads} CPU threads)"
+    )

@@ -11,9 +11,8 @@ from typing import Any
 
 import typer
 from pydantic import ValidationError
-from rich.console import Console
 
-from topmos.cli.app import app, fail, reader_options, typed
+from topmos.cli.app import app, console, fail, reader_options, typed
 
 
 def odometry_lines(poses: Any) -> list[str]:
@@ -67,7 +66,6 @@ def poses(
     Needs the extra: pip install 'topmos\\[odometry]'.
     """
     from topmos.data.odometry import OdometrySettings
-    from topmos.extras import MissingExtraError
     from topmos.pipelines.poses import estimate_scan_poses
 
     given = dict(
@@ -87,20 +85,17 @@ def poses(
             settings = OdometrySettings(**given)
     except ValidationError as exc:
         fail(_settings_error(exc))
-    except ValueError as exc:  # an unknown preset
-        fail(exc)
-    console = Console()
-    try:
-        res = estimate_scan_poses(
-            scans_dir, settings, out=out, force=force, ground_truth=ground_truth, console=console
-        )
-    except (FileExistsError, MissingExtraError, ValueError) as exc:
-        fail(exc)  # also DatasetError, OdometryError: ValueErrors naming the file
+    # an unknown preset (ConfigError), DatasetError, OdometryError, a poses file that exists,
+    # a missing extra: one line through the commands' error boundary (topmos.cli.app)
+    out_console = console()
+    res = estimate_scan_poses(
+        scans_dir, settings, out=out, force=force, ground_truth=ground_truth, console=out_console
+    )
     for line in odometry_lines(res):
-        console.print(line)
+        out_console.print(line)
     if res.score is not None:
         seg, ab = res.score.segments, res.score.absolute
-        console.print(
+        out_console.print(
             f"against {res.score.ground_truth}: translation {seg.translation_pct:.2f} % (m per "
             f"100 m), rotation {seg.rotation_deg_per_100m:.2f} deg per 100 m over segments of "
             f"{', '.join(f'{v:g}' for v in seg.lengths)} m; position RMSE "
@@ -138,32 +133,28 @@ def view(
     Writes a .rrd file (headless); open it with `rerun FILE.rrd`. Needs the extra:
     pip install 'topmos\\[viewer]'.
     """
-    from topmos.extras import MissingExtraError
     from topmos.pipelines.view import record_sequence
 
-    console = Console()
-    try:
-        res = record_sequence(
-            data,
-            out,
-            predictions=predictions,
-            overlap=overlap,
-            sequence=sequence,
-            kind=kind,
-            options=reader_options(option),
-            every=every,
-            max_scans=max_scans,
-            spawn=spawn,
-            console=console,
-        )
-    except (FileNotFoundError, MissingExtraError, ValueError) as exc:
-        fail(exc)  # also DatasetError, CacheError: ValueErrors naming the file
+    out_console = console()
+    res = record_sequence(
+        data,
+        out,
+        predictions=predictions,
+        overlap=overlap,
+        sequence=sequence,
+        kind=kind,
+        options=reader_options(option),
+        every=every,
+        max_scans=max_scans,
+        spawn=spawn,
+        console=out_console,
+    )
     rec = res.recording
-    console.print(
+    out_console.print(
         f"wrote {rec.path}: {rec.frames} frames of {res.sequence} ({', '.join(res.layers)}) in "
         f"{rec.seconds:.1f} s; open it with `rerun {rec.path}`"
     )
     if res.viewer_started:
-        console.print("viewer started")
+        out_console.print("viewer started")
     if res.viewer_error is not None:
         typer.echo(f"warning: could not start the viewer: {res.viewer_error}", err=True)

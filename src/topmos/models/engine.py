@@ -30,6 +30,8 @@ from typing import Any, Literal
 import torch
 from torch import Tensor, nn
 
+from topmos.config import ConfigError
+from topmos.extras import MissingExtraError
 from topmos.models import spconv_compat
 from topmos.models.sparse_torch import (
     TorchSparseTensor,
@@ -102,14 +104,14 @@ def resolve_engine(engine: str) -> Literal["spconv", "torch"]:
         return "spconv" if spconv_compat.SPCONV_AVAILABLE else "torch"
     if engine == "spconv":
         if not spconv_compat.SPCONV_AVAILABLE:
-            raise RuntimeError(
+            raise MissingExtraError(
                 "engine 'spconv' requested but spconv is not installed; install topmos[cpu] or "
                 "topmos[cu126], or use engine: torch"
             )
         return "spconv"
     if engine == "torch":
         return "torch"
-    raise ValueError(f"unknown sparse engine {engine!r}; expected 'spconv', 'torch' or 'auto'")
+    raise ConfigError(f"unknown sparse engine {engine!r}; expected 'spconv', 'torch' or 'auto'")
 
 
 def _tuple4(k: int | Sequence[int]) -> tuple[int, int, int, int]:

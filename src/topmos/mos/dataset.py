@@ -24,6 +24,7 @@ from torch.utils.data import Dataset
 
 from topmos.config import DataSettings, SampleWindow
 from topmos.data.objects import object_index_from_scan
+from topmos.data.readers import DatasetError
 from topmos.data.sample import KeyframeSamples, resolve_window
 from topmos.data.scan import Scan, Sequence
 from topmos.geometry.augment import Augmentation, AugmentConfig
@@ -93,7 +94,7 @@ class MOSDataset(KeyframeSamples, Dataset):
         if keyframes is None:
             keyframes = sample_keyframes(sequences, None, 0)
         if not keyframes:
-            raise ValueError("no scans to load: the sequences are empty")
+            raise DatasetError("no scans to load: the sequences are empty")
         # MOS needs no adjacent target scans, whatever the settings say
         super().__init__(sequences, resolve_window(data.window.for_inputs(), sequences), keyframes)
 
@@ -137,7 +138,7 @@ class MOSDataset(KeyframeSamples, Dataset):
         Subclasses for other tasks (semantic segmentation) override this and :meth:`eval_labels`."""
         if scan.mos is None:
             if self.require_labels:
-                raise ValueError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
+                raise DatasetError(f"{where}: scan has no MOS labels (needed for fine-tuning)")
             return np.full(len(scan), -1, np.int64)
         return scan.mos.astype(np.int64)
 

@@ -18,6 +18,7 @@ import numpy as np
 
 from topmos.config import DataSettings
 from topmos.data.label_spaces import LabelSpace, common_label_space, semseg_labels
+from topmos.data.readers import DatasetError
 from topmos.data.scan import Scan, Sequence
 from topmos.geometry.augment import AugmentConfig
 from topmos.mos.dataset import MOSDataset
@@ -53,7 +54,7 @@ class SemsegDataset(MOSDataset):
         labels = semseg_labels(scan, self.space)
         if labels is None:
             if self.require_labels:
-                raise ValueError(
+                raise DatasetError(
                     f"{where}: scan has no {self.space.name} semantic labels (needed for "
                     "semantic fine-tuning)"
                 )

@@ -15,7 +15,7 @@ from topmos.data.classes import CLASS_GROUP, CLASS_NAMES, GROUPS, MOS_MOVING, MO
 from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.scan import Sequence
-from topmos.io import Progress, ProgressArg
+from topmos.io import Progress, ProgressArg, check_output_file
 from topmos.viz.bev import heading_from_poses, plot_scan_bev
 
 
@@ -161,6 +161,7 @@ def show_scan(
 ) -> Path:
     """A bird's-eye view of scan ``scan`` of ``sequence`` with labels and boxes, written to
     ``out``; unlabelled data (custom scans, the KITTI test split) are coloured by height."""
+    check_output_file(out, "picture")
     if color_by not in ("mos", "class"):
         raise ValueError(f"color_by must be mos or class, got {color_by!r}")
     ds = open_dataset(path, kind, **(options or {}))
@@ -170,8 +171,10 @@ def show_scan(
             raise DatasetError(f"{path}: no sequences found")
         sequence = names[0]
     seq = ds.sequence(sequence)
-    if not -len(seq) <= scan < len(seq):
-        raise DatasetError(f"{path}: sequence {seq.name!r} has {len(seq)} scans; --scan {scan}")
+    if not 0 <= scan < len(seq):
+        raise DatasetError(
+            f"{ds.root}: --scan {scan}: sequence {seq.name!r} has scans 0..{len(seq) - 1}"
+        )
     s = seq[scan]
     colors = None
     if (color_by == "mos" and s.mos is None) or (color_by == "class" and s.semantic is None):

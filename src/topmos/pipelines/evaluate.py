@@ -37,8 +37,10 @@ from typing import Any
 
 import numpy as np
 
+from topmos.config import ConfigError
 from topmos.data.label_spaces import LabelSpace, semseg_labels
 from topmos.data.odometry import OdometrySettings
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.scan import Sequence
 from topmos.evaluation.metrics import MOSReport, point_outcomes
@@ -49,12 +51,13 @@ from topmos.evaluation.semseg_predictions import (
     NuScenesLidarsegWriter,
     fill_unpredicted,
 )
-from topmos.io import atomic_write
+from topmos.io import atomic_write, check_output_dir
 from topmos.models.mos_head import MOSNet
 from topmos.mos.checkpoint import FinetunedModel, load_finetuned
 from topmos.mos.dataset import excluded_scans, sample_keyframes
-from topmos.mos.evaluate import evaluate_model, resolve_device
+from topmos.mos.evaluate import cpu_threads, evaluate_model, resolve_device
 from topmos.mos.semseg_evaluate import evaluate_semseg_model
+from topmos.mos.torchfile import CheckpointError
 from topmos.pipelines.poses import PosesResult, estimate_missing_poses
 from topmos.viz.mos import plot_mos_bev
 from topmos.viz.semseg import plot_semseg_bev
@@ -91,14 +94,16 @@ class EvaluationResult:
 
 @dataclass
 class PredictResult:
-    """What :func:`predict_folder` wrote; ``scans_per_s`` counts model + I/O time (not the
-    odometry); ``odometry``: the poses estimated first (``estimate_poses``)."""
+    """What :func:`predict_folder` wrote (each path once); ``scans_per_s`` counts model + I/O
+    time (not the odometry); ``odometry``: the poses estimated first (``estimate_poses``);
+    ``threads``: the CPU threads the network ran with."""
 
     num_scans: int
     seconds: float
     paths: list[Path]
     odometry: PosesResult | None = None
     task: str = "mos"
+    threads: int = 1
 
     @property
     def scans_per_s(self) -> float:
@@ -125,7 +130,7 @@ def resolve_test_split(
     names = dataset.split_names()
     if split is not None:
         if split not in names:
-            raise ValueError(
+            raise DatasetError(
                 f"{dataset.root}: unknown split {split!r}; known: {', '.join(names)}; {hint}"
             )
         return split
@@ -133,7 +138,7 @@ def resolve_test_split(
         if cand in names and dataset.split_sequence_names(cand):
             if _is_labelled(dataset.sequences(cand)[:1], space):
                 return cand
-    raise ValueError(
+    raise DatasetError(
         f"{dataset.root}: no labelled test split found (tried {', '.join(TEST_SPLIT_ORDER)}; "
         f"splits: {', '.join(names)}); {hint}"
     )
@@ -206,6 +211,7 @@ def evaluate_checkpoint(
     config: Any = None,
     all_scans: bool = False,
     options: dict[str, Any] | None = None,
+    threads: int | None = None,
 ) -> EvaluationResult:
     """Evaluate a ``topmos finetune`` checkpoint on ``split`` of the dataset at ``data_path``
     (a semantic-segmentation checkpoint goes to :func:`evaluate_semseg_checkpoint`).
@@ -218,8 +224,13 @@ def evaluate_checkpoint(
     ``excluded_scans``; ``all_scans`` evaluates every scan, the first ones of a sequence with the
     history they have (fewer input scans, as 4DMOS), e.g. for a benchmark submission.
     options: reader options over the checkpoint's ``data.options`` (e.g. ``version``).
+    threads: CPU threads of the network (:func:`cpu_threads`).
     """
     checkpoint = Path(checkpoint)
+    if (write_predictions or pictures > 0) and out_dir is None:
+        raise ConfigError("writing predictions or pictures needs an output folder (--out)")
+    if out_dir is not None:
+        check_output_dir(out_dir, "evaluation folder")
     if net is None or config is None:
         model = load_finetuned(checkpoint, engine=engine)
         if model.task == "semseg":
@@ -238,6 +249,7 @@ def evaluate_checkpoint(
                 progress=progress,
                 console=console,
                 options=options,
+                threads=threads,
             )
         net, config = model.net, model.config
     data = config.data
@@ -245,9 +257,7 @@ def evaluate_checkpoint(
     split = resolve_test_split(dataset, split)
     sequences = dataset.sequences(split)
     if not sequences:
-        raise ValueError(f"{data_path}: split {split!r} has no sequences on disk")
-    if (write_predictions or pictures > 0) and out_dir is None:
-        raise ValueError("writing predictions or pictures needs an output folder (--out)")
+        raise DatasetError(f"{data_path}: split {split!r} has no sequences on disk")
     out = Path(out_dir) if out_dir is not None else None
     window = data.window.for_inputs()
     if all_scans:
@@ -267,21 +277,22 @@ def evaluate_checkpoint(
         layout = "kitti" if dataset.kind == "kitti" else "npy"
         writer = PredictionWriter(out / "predictions", layout=layout)  # type: ignore[operator]
     t0 = time.perf_counter()
-    report, kept, n = evaluate_model(
-        net,
-        sequences,
-        data,
-        threshold=config.loss.threshold,
-        batch_size=batch_size,
-        num_workers=num_workers,
-        device=resolve_device(device),
-        keyframes=keyframes,
-        writer=writer,
-        keep=set(wanted),
-        progress=progress,
-        description=f"evaluate {split}",
-        console=console,
-    )
+    with cpu_threads(threads, config.train.cpu_threads):
+        report, kept, n = evaluate_model(
+            net,
+            sequences,
+            data,
+            threshold=config.loss.threshold,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            device=resolve_device(device),
+            keyframes=keyframes,
+            writer=writer,
+            keep=set(wanted),
+            progress=progress,
+            description=f"evaluate {split}",
+            console=console,
+        )
     seconds = time.perf_counter() - t0
     result = EvaluationResult(
         report=report,
@@ -339,6 +350,7 @@ def predict_folder(
     estimate_poses: bool = False,
     odometry: OdometrySettings | None = None,
     out_dir: str | Path | None = None,
+    threads: int | None = None,
     **options: Any,
 ) -> PredictResult:
     """Moving masks for every scan of a custom scan folder (or a folder of such folders); class
@@ -349,8 +361,10 @@ def predict_folder(
     ``min_range`` of the model's config). ``options`` go to the reader (``poses``, ...).
     estimate_poses: first write ``F/poses.txt`` with KISS-ICP (settings ``odometry``, an
     :class:`~topmos.data.odometry.OdometrySettings`; default detected) for every folder without
-    one (after the checkpoint loaded, so a bad checkpoint costs no odometry). out_dir: write
-    ``out_dir/<sequence>/predictions/<name>.npy`` instead (the scan folders stay untouched).
+    one (after the checkpoint loaded, so a bad checkpoint costs no odometry). Two scans of a
+    folder with the same name (``x.bin`` and ``x.pcd``) are a DatasetError: their outputs would
+    overwrite each other. threads: CPU threads of the network (:func:`cpu_threads`). out_dir:
+    write ``out_dir/<sequence>/predictions/<name>.npy`` instead (the scan folders stay untouched).
     """
     model = load_finetuned(checkpoint, engine=engine)
     estimated = None
@@ -358,21 +372,26 @@ def predict_folder(
         estimated = estimate_missing_poses(scans_dir, odometry, progress=progress, console=console)
     dataset = open_dataset(scans_dir, kind=kind, **options)
     sequences = dataset.sequences(None)
+    out_folder = "semseg" if model.task == "semseg" else "predictions"
+    check_predict_outputs(sequences, out_folder)
     if model.task == "semseg":
-        return predict_semseg_folder(
-            model,
-            sequences,
-            scans_dir,
-            batch_size,
-            num_workers,
-            device,
-            progress,
-            console,
-            odometry=estimated,
-            out_dir=out_dir,
-        )
+        with cpu_threads(threads, model.config.train.cpu_threads) as n_threads:
+            res = predict_semseg_folder(
+                model,
+                sequences,
+                scans_dir,
+                batch_size,
+                num_workers,
+                device,
+                progress,
+                console,
+                odometry=estimated,
+                out_dir=out_dir,
+            )
+        res.threads = n_threads
+        return res
     net, config = model.net, model.config
-    paths: list[Path] = []
+    written: dict[Path, None] = {}
 
     class _NextToInput:
         """A prediction writer that puts each mask next to the scan file it belongs to."""
@@ -382,24 +401,57 @@ def predict_folder(
 
         def write(self, seq: str, idx: int, state: np.ndarray) -> Path:
             path = next_to_input(scans_dir, self.by_name[seq], idx, "predictions", out_dir)
-            paths.append(write_npy_prediction(path, state))
+            written[write_npy_prediction(path, state)] = None
             return path
 
     t0 = time.perf_counter()
-    _, _, n = evaluate_model(
-        net,
-        sequences,
-        config.data,
-        threshold=config.loss.threshold,
-        batch_size=batch_size,
-        num_workers=num_workers,
-        device=resolve_device(device),
-        writer=_NextToInput(),
-        progress=progress,
-        description="predict",
-        console=console,
-    )
-    return PredictResult(n, time.perf_counter() - t0, paths, estimated)
+    with cpu_threads(threads, config.train.cpu_threads) as n_threads:
+        _, _, n = evaluate_model(
+            net,
+            sequences,
+            config.data,
+            threshold=config.loss.threshold,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            device=resolve_device(device),
+            writer=_NextToInput(),
+            progress=progress,
+            description="predict",
+            console=console,
+        )
+    return PredictResult(n, time.perf_counter() - t0, list(written), estimated, threads=n_threads)
+
+
+def duplicate_stems(sequences: list[Sequence]) -> list[tuple[Path, Path]]:
+    """Pairs of scan files of one folder with the same name but another suffix (``x.bin``,
+    ``x.pcd``): their outputs would both be ``x.npy``."""
+    pairs = []
+    for s in sequences:
+        seen: dict[str, Path] = {}
+        for f in getattr(s, "files", None) or []:
+            f = Path(f)
+            if f.stem in seen:
+                pairs.append((seen[f.stem], f))
+            else:
+                seen[f.stem] = f
+    return pairs
+
+
+def check_predict_outputs(sequences: list[Sequence], folder: str) -> None:
+    """DatasetError when two scans of a folder would write the same ``<folder>/<name>.npy``,
+    OutputPathError when ``<scan folder>/<folder>`` cannot be a folder; before any work."""
+    clashes = duplicate_stems(sequences)
+    if clashes:
+        a, b = clashes[0]
+        more = f" (and {len(clashes) - 1} more pairs)" if len(clashes) > 1 else ""
+        raise DatasetError(
+            f"{b}: has the same name as {a.name}{more}; both outputs would be "
+            f"{folder}/{a.stem}.npy. Rename or move one of them"
+        )
+    for s in sequences:
+        where = getattr(s, "folder", None)
+        if where is not None:
+            check_output_dir(Path(where) / folder, f"{folder} folder")
 
 
 def next_to_input(
@@ -414,7 +466,7 @@ def next_to_input(
     files = getattr(sequence, "files", None)
     where = getattr(sequence, "folder", None)
     if files is None or where is None:
-        raise ValueError(f"{scans_dir}: sequence {sequence.name!r} is not a folder of scan files")
+        raise DatasetError(f"{scans_dir}: sequence {sequence.name!r} is not a folder of scan files")
     base = Path(where) if out_dir is None else Path(out_dir) / sequence.name
     return base / folder / f"{Path(files[index]).stem}.npy"
 
@@ -456,7 +508,7 @@ class SemsegPredictionFiles:
             self._kitti = KittiSemanticWriter(root)
             self.layout = "semantic-kitti"
         else:
-            raise ValueError(
+            raise DatasetError(
                 f"{dataset.root}: no official semantic prediction format for {dataset.kind!r} "
                 "data (nuScenes and SemanticKITTI layouts have one)"
             )
@@ -474,7 +526,7 @@ class SemsegPredictionFiles:
             source, row_bytes = Path(seq.scan_files[index]), 16
         n_file = source.stat().st_size // row_bytes
         if n_file != len(filled):
-            raise ValueError(
+            raise DatasetError(
                 f"{source}: {n_file} points in the file but {len(filled)} were read (rows with "
                 "NaN/inf coordinates dropped); a submission needs one class per point of the file"
             )
@@ -539,6 +591,7 @@ def evaluate_semseg_checkpoint(
     progress: bool = True,
     console: Any = None,
     options: dict[str, Any] | None = None,
+    threads: int | None = None,
 ) -> EvaluationResult:
     """Per-class IoU and mIoU of a semantic-segmentation checkpoint on ``split`` of a dataset.
 
@@ -551,22 +604,22 @@ def evaluate_semseg_checkpoint(
     checkpoint = Path(checkpoint)
     config, space = model.config, model.label_space
     if space is None:
-        raise ValueError(f"{checkpoint}: a semantic checkpoint without a label space")
+        raise CheckpointError(f"{checkpoint}: a semantic checkpoint without a label space")
     dataset = open_dataset(
         data_path, kind=config.data.kind, **{**config.data.options, **(options or {})}
     )
     split = resolve_test_split(dataset, split, space)
     sequences = dataset.sequences(split)
     if not sequences:
-        raise ValueError(f"{data_path}: split {split!r} has no sequences on disk")
+        raise DatasetError(f"{data_path}: split {split!r} has no sequences on disk")
     theirs = getattr(sequences[0], "label_space", None)
     if theirs != space.name:
-        raise ValueError(
+        raise DatasetError(
             f"{checkpoint}: trained on the {space.name} classes but {data_path} provides "
             f"{theirs or 'no semantic labels'}"
         )
     if (write_predictions or pictures > 0) and out_dir is None:
-        raise ValueError("writing predictions or pictures needs an output folder (--out)")
+        raise ConfigError("writing predictions or pictures needs an output folder (--out)")
     out = Path(out_dir) if out_dir is not None else None
     keyframes = sample_keyframes(sequences, max_scans, config.train.seed, salt=2)
     keys = [(sequences[s].name, k) for s, k in keyframes]
@@ -576,21 +629,22 @@ def evaluate_semseg_checkpoint(
         assert out is not None
         writer = SemsegPredictionFiles(out / "predictions", dataset, split, sequences, space)
     t0 = time.perf_counter()
-    confusion, kept, n = evaluate_semseg_model(
-        model.net,
-        sequences,
-        config.data,
-        space,
-        batch_size=batch_size,
-        num_workers=num_workers,
-        device=resolve_device(device),
-        keyframes=keyframes,
-        writer=writer,
-        keep=set(wanted),
-        progress=progress,
-        description=f"evaluate {split}",
-        console=console,
-    )
+    with cpu_threads(threads, config.train.cpu_threads):
+        confusion, kept, n = evaluate_semseg_model(
+            model.net,
+            sequences,
+            config.data,
+            space,
+            batch_size=batch_size,
+            num_workers=num_workers,
+            device=resolve_device(device),
+            keyframes=keyframes,
+            writer=writer,
+            keep=set(wanted),
+            progress=progress,
+            description=f"evaluate {split}",
+            console=console,
+        )
     seconds = time.perf_counter() - t0
     convention = CONVENTION_OF_SPACE[space.name]
     report = confusion.compute(convention)  # type: ignore[arg-type]

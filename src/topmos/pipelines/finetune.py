@@ -23,7 +23,10 @@ import lightning as L
 
 from topmos.config import FinetuneConfig
 from topmos.data.label_spaces import label_space
+from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset, open_sequences
+from topmos.io import check_output_dir
+from topmos.mos.checkpoint import encoder_weights
 from topmos.pipelines.evaluate import evaluate_checkpoint, resolve_test_split
 from topmos.training.fewshot import FewShotSplit, select_fewshot
 from topmos.training.finetune import FinetuneResult, fit_mos, resolve_task, write_summary
@@ -44,7 +47,7 @@ def fewshot_sequences(
         ds = open_dataset(data_path, kind=config.data.kind, **config.data.options)
         val_seqs = ds.sequences(fs.val_split)
         if not val_seqs:
-            raise ValueError(f"{data_path}: validation split {fs.val_split!r} has no sequences")
+            raise DatasetError(f"{data_path}: validation split {fs.val_split!r} has no sequences")
         val_named = [s.name for s in val_seqs]
         by_name.update({s.name: s for s in val_seqs})
     window = config.data.window.for_inputs()
@@ -66,7 +69,7 @@ def run_finetune(
     data_path: str | Path,
     out_dir: str | Path,
     init: str | Path | None = None,
-    resume: bool = False,
+    resume: bool | str | Path = False,
     test: bool = True,
     devices: int = 1,
     num_nodes: int = 1,
@@ -81,6 +84,9 @@ def run_finetune(
     (without it an ``out_dir`` holding checkpoints is refused). test: evaluate the test split with
     every selected checkpoint at the end. Returns a :class:`FinetuneResult`.
     """
+    check_output_dir(out_dir, "run folder")  # bad paths and files first, before any data
+    if init is not None:  # a bad or unsafe --init file is refused before any data is read
+        encoder_weights(init)
     split, train_seqs, val_seqs = fewshot_sequences(data_path, config)
     if test:  # fail before training, not after it
         check_test_split(config, data_path, [*train_seqs, *val_seqs])

@@ -17,6 +17,9 @@ from typing import Any, Literal
 
 import numpy as np
 
+from topmos.config import ConfigError
+from topmos.data.readers import DatasetError
+
 Unit = Literal["sequence", "scan"]
 FractionOf = Literal["pool", "train"]
 
@@ -83,18 +86,18 @@ def select_fewshot(
     lists keep the shuffled order; ``scans`` lists each sequence's scans in increasing order.
     """
     if not 0.0 < fraction <= 1.0:
-        raise ValueError(f"fraction must be in (0, 1], got {fraction}")
+        raise ConfigError(f"fewshot.fraction must be in (0, 1], got {fraction}")
     if unit not in ("sequence", "scan"):
-        raise ValueError(f"fewshot unit must be 'sequence' or 'scan', got {unit!r}")
+        raise ConfigError(f"fewshot.unit must be 'sequence' or 'scan', got {unit!r}")
     if fraction_of not in ("pool", "train"):
-        raise ValueError(f"fewshot fraction_of must be 'pool' or 'train', got {fraction_of!r}")
+        raise ConfigError(f"fewshot.fraction_of must be 'pool' or 'train', got {fraction_of!r}")
     names = list(dict.fromkeys(train_names))
     if len(names) != len(train_names):
-        raise ValueError("training sequence names are not unique")
+        raise DatasetError(f"training sequence names are not unique: {sorted(train_names)}")
     order = [names[i] for i in np.random.default_rng([seed, 11]).permutation(len(names))]
     if val_names is None:
         if len(order) < 2:
-            raise ValueError(
+            raise DatasetError(
                 f"the training split has {len(order)} sequence(s); at least 2 are needed to carve "
                 "a validation set from it (or give fewshot.val_split)"
             )
@@ -105,22 +108,22 @@ def select_fewshot(
         val = list(val_names)
         pool = [n for n in order if n not in set(val)]
         if not pool:
-            raise ValueError("no training sequences left after removing the validation split")
+            raise DatasetError("no training sequences left after removing the validation split")
         reference = pool  # the validation sequences are not part of the training split
     if keyframes is not None:
         missing = [n for n in reference if n not in keyframes]
         if missing:
-            raise ValueError(f"keyframes missing for training sequences {missing[:5]}")
+            raise DatasetError(f"keyframes missing for training sequences {missing[:5]}")
     if unit == "sequence":
         n = _count(fraction, len(reference), len(pool))
         train, scans = pool[:n], None
     else:
         if keyframes is None:
-            raise ValueError("fewshot unit 'scan' needs the keyframes of every training sequence")
+            raise ConfigError("fewshot unit 'scan' needs the keyframes of every training sequence")
         candidates = [(name, int(k)) for name in pool for k in keyframes[name]]
         n_ref = sum(len(keyframes[name]) for name in reference)
         if not candidates:
-            raise ValueError("the pool has no usable scans (sequences shorter than the window)")
+            raise DatasetError("the pool has no usable scans (sequences shorter than the window)")
         n = _count(fraction, n_ref, len(candidates))
         pick = np.random.default_rng([seed, 12]).permutation(len(candidates))[:n]
         chosen: dict[str, list[int]] = {}

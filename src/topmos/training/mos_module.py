@@ -29,6 +29,7 @@ from topmos.config import FinetuneConfig
 from topmos.evaluation.metrics import MOSMetrics, MOSReport
 from topmos.models.mos_head import MOSNet
 from topmos.mos.evaluate import update_metrics
+from topmos.mos.torchfile import stamp
 from topmos.training.module import NonFiniteGuard, NonFiniteSkipMixin
 
 
@@ -52,6 +53,11 @@ class MOSModule(NonFiniteSkipMixin, L.LightningModule):
             "fine-tuning loss",
             "lower optim.lr or check the data",
         )
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # the last hook before the file is written: its content checksum (mos.torchfile),
+        # verified by every topmos load
+        stamp(checkpoint)
 
     @property
     def threshold_logit(self) -> float:

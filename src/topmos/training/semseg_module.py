@@ -29,11 +29,12 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from topmos.config import FinetuneConfig
+from topmos.config import ConfigError, FinetuneConfig
 from topmos.data.label_spaces import label_space
 from topmos.evaluation.semseg import CONVENTION_OF_SPACE, SemsegConfusion, SemsegReport
 from topmos.models.semseg_head import SemsegNet, logits_to_labels, semseg_loss
 from topmos.mos.semseg_evaluate import update_semseg
+from topmos.mos.torchfile import stamp
 from topmos.training.mos_module import MOSModule
 
 TASK = "semseg"
@@ -53,7 +54,7 @@ class SemsegModule(L.LightningModule):
         cfg = FinetuneConfig.model_validate(config)
         name = space or cfg.semseg.label_space
         if name is None:
-            raise ValueError(
+            raise ConfigError(
                 "semantic fine-tuning needs a label space: set semseg.label_space or read the "
                 "data with a reader that provides one"
             )
@@ -80,6 +81,10 @@ class SemsegModule(L.LightningModule):
         c = self.space.num_classes
         self._train_conf = torch.zeros(c * c, dtype=torch.long)
         self.train_miou_history: list[float] = []  # pooled train mIoU of each epoch
+
+    def on_save_checkpoint(self, checkpoint: dict[str, Any]) -> None:
+        # the last hook before the file is written: its content checksum (mos.torchfile)
+        stamp(checkpoint)
 
     def forward(self, batch: dict[str, Any]) -> Tensor:
         """(sum N_b, C) logits of the batch's current points (``current_index`` order)."""
