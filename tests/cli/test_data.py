@@ -40,7 +40,7 @@ def test_info_and_show(tmp_path):
     res = runner.invoke(app, ["show", str(tmp_path / "k"), str(png), "--seq", "99"])  # old name
     assert res.exit_code == 1 and "unknown sequence '99'" in res.output
     res = runner.invoke(app, ["show", str(tmp_path / "k"), str(png), "--scan", "7"])
-    assert res.exit_code == 1 and "has 3 scans" in res.output
+    assert res.exit_code == 1 and "has scans 0..2" in res.output
     assert "--seq " not in runner.invoke(app, ["show", "--help"], terminal_width=200).output
 
 

@@ -98,6 +98,11 @@ def _accepted(key: str, value: str) -> bool:
             build("preprocess", "paper").model_dump(),
         ]
         return any(_has_key(t, key) for t in trees)
+    parts = key.split(".")  # `reproduce --set finetune.KEY` / `pretrain.METHOD.KEY`
+    if parts[0] == "finetune" and len(parts) > 1:
+        key = ".".join(parts[1:])
+    elif parts[0] == "pretrain" and len(parts) > 2:
+        key = ".".join(parts[2:])
     item = f"{key}={value}"
     try:
         WorldConfig.load(None, [item])

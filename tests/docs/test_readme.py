@@ -78,6 +78,8 @@ def test_readme_walkthrough_runs_as_written(tmp_path, monkeypatch):
         assert args is not None, f"not a topmos command: {line}"
         if args[0] == "view" and importlib.util.find_spec("rerun") is None:
             continue  # the optional `viewer` extra
+        if args[0] == "reproduce":
+            continue  # every experiment at --scale smoke: tests/reproduce/test_smoke.py runs it
         out = _run(args)
         ran.append(args[0])
         if args[0] == "finetune":
