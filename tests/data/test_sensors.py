@@ -35,7 +35,13 @@ def test_small_variants_reduce_resolution():
         assert small.azimuth_steps * small.n_beams < big.azimuth_steps * big.n_beams / 3
         assert small.rotation_hz == big.rotation_hz and small.keyframe_every == big.keyframe_every
     assert get_sensor("nuscenes-small").n_beams == 32
-    assert set(SENSOR_PRESETS) == {"nuscenes", "nuscenes-small", "kitti", "kitti-small"}
+    assert set(SENSOR_PRESETS) == {
+        "nuscenes",
+        "nuscenes-small",
+        "kitti",
+        "kitti-small",
+        "kitti-64-small",
+    }
 
 
 def test_unknown_preset_lists_the_presets():
