@@ -12,22 +12,42 @@ kernel maps are rebuilt every iteration (as in training) and included.
 
     python benchmarks/encoder.py                       # CPU, 2 threads, both engines, both plans
     python benchmarks/encoder.py --device cuda --amp   # on a GPU
+    python benchmarks/encoder.py --compare-me          # side by side with MinkowskiEngine
+
+``--compare-me`` reads the shared voxel file (``--voxels``, int32 (N, 5) ``[b, x, y, z, t]``), and
+for every thread count, plan and repeat runs MinkowskiEngine's bench (``me_unet_bench.py`` of the
+shared bench folder, in the venv that ``me_venv.sh`` builds, when it is present) and then topmos's
+engines back to back on the same voxels (centres ``(xyz + 0.5) * voxel`` with time index ``-t``),
+with the same protocol: loss ``mean(out^2)`` of the 128-d per-voxel output, one warm-up, median
+of 3 forward + backward (topmos's timer also includes the voxelization of the centres, ME's
+excludes building its coordinate map). It prints every run with the 1-minute load average and the ratio
+ME / topmos of each pair, then the medians over the repeats.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
+import re
 import resource
 import statistics
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 import torch
 
 SIZES = {"50k": (12, 1024), "150k": (32, 1200)}
+_ROOT = Path(__file__).resolve().parents[1]
+# the shared bench folder beside the checkout (../shared/bench; a worktree one level deeper)
+BENCH_DIR = next(
+    (p for p in (_ROOT.parent / "shared/bench", _ROOT.parents[1] / "shared/bench") if p.is_dir()),
+    _ROOT.parent / "shared/bench",
+)
+ME_PLAN = {"4dmos": "narrow", "paper": "paper"}  # topmos plan -> me_unet_bench.py plan
 
 
 def street_window(
@@ -129,6 +149,98 @@ def run_one(engine: str, plan: str, size: str, iters: int, device: str, amp: boo
     }
 
 
+def run_shared(engine: str, plan: str, voxels_path: str, iters: int) -> dict:
+    """topmos on the shared voxels with me_unet_bench.py's protocol (loss mean(out^2))."""
+    from topmos.models.encoder import EncoderConfig, SparseUNet4D
+
+    vox = np.load(voxels_path)
+    if vox.ndim != 2 or vox.shape[1] != 5:
+        raise SystemExit(f"{voxels_path}: expected int (N, 5) [b, x, y, z, t], got {vox.shape}")
+    torch.manual_seed(0)
+    model = SparseUNet4D(EncoderConfig(engine=engine, plan=plan, out_dim=128)).train()
+    pts = torch.from_numpy(((vox[:, 1:4] + 0.5) * model.config.voxel_size).astype(np.float32))
+    t = torch.from_numpy(-vox[:, 4].astype(np.int64))
+    b = torch.from_numpy(vox[:, 0].astype(np.int64))
+    n_vox = model.voxelize(pts, t, b).num_voxels
+    if n_vox != len(vox):
+        raise SystemExit(f"voxelization gave {n_vox} voxels for {len(vox)} input voxels")
+    times = []
+    for _ in range(iters + 1):
+        t0 = time.perf_counter()
+        # per-voxel output as ME's; voxelization (ME's is outside its timer) and maps included
+        model.forward_voxels(model.voxelize(pts, t, b)).square().mean().backward()
+        times.append(time.perf_counter() - t0)
+        model.zero_grad(set_to_none=True)
+    return {
+        "engine": model.engine,
+        "plan": plan,
+        "voxels": n_vox,
+        "total_s": statistics.median(times[1:]),
+        "peak_mb": resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        "threads": torch.get_num_threads(),
+    }
+
+
+def _me_python(me_venv: str | None) -> str | None:
+    """The ME venv's python (``--me-venv``, else where me_venv.sh puts it), or None."""
+    cands = [Path(me_venv)] if me_venv else []
+    cands.append(Path(os.environ.get("TMPDIR", "/tmp")) / "me-venv")
+    for v in cands:
+        py = v / "bin" / "python"
+        if py.exists():
+            return str(py)
+    return None
+
+
+def compare_me(args: argparse.Namespace) -> None:
+    """ME and topmos back to back on the shared voxels; prints each pair's ratio and medians."""
+    me_py = _me_python(args.me_venv)
+    me_script = Path(args.bench_dir) / "me_unet_bench.py"
+    if me_py is None:
+        print("no MinkowskiEngine venv (build it with shared/bench/me_venv.sh): topmos only")
+    engines = args.engines.split(",")
+    rows: dict[tuple[int, str, str], list[float]] = {}
+    for rep in range(args.repeats):
+        for threads in (int(x) for x in args.threads_list.split(",")):
+            for plan in args.plans.split(","):
+                runs = []
+                if me_py is not None:
+                    cmd = [me_py, str(me_script), args.voxels, ME_PLAN[plan], str(threads)]
+                    load = os.getloadavg()[0]
+                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    m = re.search(r"median ([0-9.]+)s peak_rss ([0-9]+)MB", proc.stdout)
+                    if proc.returncode != 0 or m is None:
+                        print(f"ME {plan} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+                    else:
+                        runs.append(("ME", float(m.group(1)), float(m.group(2)), load))
+                for engine in engines:
+                    cmd = [sys.executable, __file__, "--single-shared", "--engines", engine]
+                    cmd += ["--plans", plan, "--voxels", args.voxels, "--threads", str(threads)]
+                    cmd += ["--iters", str(args.iters)]
+                    load = os.getloadavg()[0]
+                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    if proc.returncode != 0:
+                        print(f"{engine}/{plan} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+                        continue
+                    r = json.loads(proc.stdout.strip().splitlines()[-1])
+                    runs.append((engine, r["total_s"], r["peak_mb"], load))
+                me = next((x[1] for x in runs if x[0] == "ME"), None)
+                for name, sec, mb, load in runs:
+                    rows.setdefault((threads, plan, name), []).append(sec)
+                    ratio = f"  ME/this {me / sec:.2f}x" if me and name != "ME" else ""
+                    print(
+                        f"rep {rep} threads {threads} {plan:6s} {name:7s} {sec:6.2f} s "
+                        f"{mb:6.0f} MB  load {load:.2f}{ratio}",
+                        flush=True,
+                    )
+    print("medians over repeats (ratio = median ME / median topmos engine):")
+    for (threads, plan, name), secs in rows.items():
+        med = statistics.median(secs)
+        me = rows.get((threads, plan, "ME"))
+        ratio = f"  {statistics.median(me) / med:.2f}x" if me and name != "ME" else ""
+        print(f"threads {threads} {plan:6s} {name:7s} {med:6.2f} s (n={len(secs)}){ratio}")
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawTextHelpFormatter)
     ap.add_argument("--engines", default="spconv,torch")
@@ -138,9 +250,24 @@ def main() -> None:
     ap.add_argument("--threads", type=int, default=2)
     ap.add_argument("--device", default="cpu")
     ap.add_argument("--amp", action="store_true", help="autocast (fp16 on CUDA, bf16 on CPU)")
+    ap.add_argument("--compare-me", action="store_true", help="side by side with ME (see above)")
+    ap.add_argument("--voxels", default=str(BENCH_DIR / "street_voxels_107k.npy"))
+    ap.add_argument("--bench-dir", default=str(BENCH_DIR), help="folder of me_unet_bench.py")
+    ap.add_argument("--me-venv", default=None, help="ME venv (default: $TMPDIR/me-venv)")
+    ap.add_argument(
+        "--threads-list", default="2,1", help="thread counts for --compare-me (e.g. 2,1)"
+    )
+    ap.add_argument("--repeats", type=int, default=1, help="--compare-me rounds")
     ap.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
+    ap.add_argument("--single-shared", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.compare_me:
+        compare_me(args)
+        return
+    if args.single_shared:
+        print(json.dumps(run_shared(args.engines, args.plans, args.voxels, args.iters)))
+        return
     if args.single:
         res = run_one(args.engines, args.plans, args.sizes, args.iters, args.device, args.amp)
         print(json.dumps(res))

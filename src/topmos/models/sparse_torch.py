@@ -29,21 +29,11 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from topmos.models import sparse_cpu
+
 PAD = 2  # max kernel radius supported by the key linearisation (5-wide kernels)
 MAP_OFFSET_CHUNK = 8  # kernel offsets per searchsorted call when building SubM maps
-NARROW = 8  # matmuls with at most this many output columns are done as the transposed product
-
-
-def _mm(a: Tensor, b: Tensor) -> Tensor:
-    """``a @ b`` for (P, I) x (I, O). For O <= NARROW the product is computed as ``(b^T a^T)^T``.
-
-    MKL's fp32 GEMM is slow for tall-skinny outputs with few columns (measured on the 2-core AMD
-    EPYC VM: (35000, 8) x (8, 8) 0.42 ms, the transposed product 0.13 ms); the result is then a
-    transposed view, which ``index_add_`` / ``+=`` accept as is.
-    """
-    if b.shape[1] <= NARROW and a.shape[0] > b.shape[1]:
-        return torch.mm(b.t(), a.t()).t()
-    return a @ b
+NARROW = 8  # GEMMs with at most this many output columns are done as the transposed product
 
 
 @dataclass
@@ -137,6 +127,15 @@ def subm_kernel_map(
     dkeys = offset_keys(offs[:center], spatial_shape)  # first half; the rest is mirrored
     in_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
     out_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
+    ar = torch.arange(n, device=device)
+    in_idx[center], out_idx[center] = ar, ar
+    if n > 0 and device.type == "cpu" and sparse_cpu.NUMBA_AVAILABLE:
+        # runs of offsets that differ only in the last two coordinates (z, t)
+        lead = offs[:center, :-2].tolist()
+        groups = [j for j in range(center) if j == 0 or lead[j] != lead[j - 1]] + [center]
+        counts, i_all, o_all = sparse_cpu.subm_pairs(skeys, perm, dkeys, groups)
+        _mirror(in_idx, out_idx, 0, i_all.split(counts), o_all.split(counts))
+        return KernelMap(in_idx, out_idx, n, identity=center)
     # a few offsets per searchsorted call: (chunk, N) temporaries stay small (fewer fresh pages,
     # better cache use) instead of (K/2, N) int64 blocks of ~50-75 MB at 150k sites
     chunk = MAP_OFFSET_CHUNK if n > 0 else center
@@ -148,14 +147,24 @@ def subm_kernel_map(
         o_all = perm[hit_col]  # output row (sorted position -> row)
         i_all = perm[pos[hit_k, hit_col]]  # its neighbour at o + d_k
         counts = torch.bincount(hit_k, minlength=stop - start).tolist()
-        for j, (i, o) in enumerate(zip(i_all.split(counts), o_all.split(counts), strict=True)):
-            k = start + j
-            in_idx[k], out_idx[k] = i, o
-            # mirror: offset -d_k has kernel index num_k - 1 - k, pair (o, i)
-            in_idx[num_k - 1 - k], out_idx[num_k - 1 - k] = o, i
-    ar = torch.arange(n, device=device)
-    in_idx[center], out_idx[center] = ar, ar
+        _mirror(in_idx, out_idx, start, i_all.split(counts), o_all.split(counts))
     return KernelMap(in_idx, out_idx, n, identity=center)
+
+
+def _mirror(
+    in_idx: list[Tensor],
+    out_idx: list[Tensor],
+    start: int,
+    ins: Sequence[Tensor],
+    outs: Sequence[Tensor],
+) -> None:
+    """Store the pairs of offsets ``start, start + 1, ...`` and their mirrors: offset ``-d_k``
+    (kernel index ``K - 1 - k``) has the pairs ``(o, i)``."""
+    num_k = len(in_idx)
+    for j, (i, o) in enumerate(zip(ins, outs, strict=True)):
+        k = start + j
+        in_idx[k], out_idx[k] = i, o
+        in_idx[num_k - 1 - k], out_idx[num_k - 1 - k] = o, i
 
 
 def down_kernel_map(
@@ -195,23 +204,59 @@ def down_kernel_map(
     return KernelMap(in_idx, out_idx, int(ukeys.numel())), out_indices, out_shape
 
 
+def _scatter_add(out: Tensor, index: Tensor, src: Tensor) -> None:
+    """``out[index] += src`` where ``index`` has no repeats (one kernel offset of a map)."""
+    if sparse_cpu.can_scatter(out) and src.dtype == out.dtype:
+        sparse_cpu.scatter_add_rows(out, index, src)
+    else:
+        out.index_add_(0, index, src)
+
+
+class _Workspace:
+    """Flat buffers reused by every offset of one conv call (no fresh pages per offset)."""
+
+    def __init__(self, like: Tensor, rows: int, *widths: int) -> None:
+        self.bufs = [like.new_empty(rows * w) for w in widths]
+
+    def view(self, slot: int, rows: int, cols: int) -> Tensor:
+        return self.bufs[slot][: rows * cols].view(rows, cols)
+
+
+def _max_pairs(kmap: KernelMap) -> int:
+    return max((int(i.numel()) for k, i in enumerate(kmap.in_idx) if k != kmap.identity), default=0)
+
+
 class SparseConvFunction(torch.autograd.Function):
-    """``out[o] = sum_k sum_{(i, o) in map_k} x[i] @ W[k]`` with W as (K, C_in, C_out).
+    """``out[o] = sum_k sum_{(i, o) in map_k} W[:, k] x[i]`` with W as (C_out, K, C_in) (KRSC).
 
     A custom Function (not plain autograd) so backward does not allocate one (N, C) zero tensor per
-    offset: ``gW[k] = x[i_k]^T g[o_k]`` and ``gx.index_add_(0, i_k, g[o_k] @ W[k]^T)``.
+    offset: ``gW[:, k] = g[o_k]^T x[i_k]`` and ``gx[i_k] += g[o_k] W[:, k]``. Per offset: gather
+    into a reused buffer, one GEMM into a reused buffer, scatter-add (race-free, see
+    :mod:`topmos.models.sparse_cpu`). The weight is used in the parameter's own KRSC layout (BLAS
+    reads the strided per-offset slices), so no copy of it is made.
     """
 
     @staticmethod
     def forward(ctx: Any, x: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:  # type: ignore[override]
         ctx.save_for_backward(x, weight)
         ctx.kmap = kmap
-        out = x.new_zeros(kmap.n_out, weight.shape[2])
+        c_out, _, c_in = weight.shape
+        narrow = c_out <= NARROW
+        if kmap.identity >= 0:
+            out = x @ weight[:, kmap.identity].t()
+        else:
+            out = x.new_zeros(kmap.n_out, c_out)
+        ws = _Workspace(x, _max_pairs(kmap), c_in, c_out)
         for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
-            if k == kmap.identity:
-                out += _mm(x, weight[k])
-            elif i.numel() > 0:
-                out.index_add_(0, o, _mm(x.index_select(0, i), weight[k]))
+            p = int(i.numel())
+            if k == kmap.identity or p == 0:
+                continue
+            xg = torch.index_select(x, 0, i, out=ws.view(0, p, c_in))
+            if narrow:  # (C_out, C_in) x (C_in, P): MKL is slow for (P, <= 8) outputs
+                y = torch.mm(weight[:, k], xg.t(), out=ws.view(1, c_out, p)).t()
+            else:
+                y = torch.mm(xg, weight[:, k].t(), out=ws.view(1, p, c_out))
+            _scatter_add(out, o, y)
         return out
 
     @staticmethod
@@ -220,38 +265,40 @@ class SparseConvFunction(torch.autograd.Function):
         kmap: KernelMap = ctx.kmap
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        gx = torch.zeros_like(x) if need_x else None
+        c_out, _, c_in = weight.shape
+        narrow = c_in <= NARROW
+        gx = None
+        if need_x:
+            if kmap.identity >= 0:
+                gx = grad_out @ weight[:, kmap.identity]
+            else:
+                gx = x.new_zeros(x.shape)
         gw = torch.zeros_like(weight) if need_w else None
-        # the (C_in, P) x (P, C_out) weight-gradient GEMM is faster as (C_out, P) x (P, C_in)
-        # when C_out is narrow (same MKL effect as in _mm)
-        gw_t = weight.shape[2] <= NARROW
+        if gw is not None and kmap.identity >= 0:
+            torch.mm(grad_out.t(), x, out=gw[:, kmap.identity])
+        ws = _Workspace(x, _max_pairs(kmap), c_out, c_in, c_in)
         for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
-            if k == kmap.identity:
-                if gw is not None:
-                    gw[k] = (grad_out.t() @ x).t() if gw_t else x.t() @ grad_out
-                if gx is not None:
-                    gx += _mm(grad_out, weight[k].t())
-            elif i.numel() > 0:
-                g = grad_out.index_select(0, o)
-                if gw is not None:
-                    xi = x.index_select(0, i)
-                    gw[k] = (g.t() @ xi).t() if gw_t else xi.t() @ g
-                if gx is not None:
-                    gx.index_add_(0, i, _mm(g, weight[k].t()))
+            p = int(i.numel())
+            if k == kmap.identity or p == 0:
+                continue
+            g = torch.index_select(grad_out, 0, o, out=ws.view(0, p, c_out))
+            if gw is not None:
+                xi = torch.index_select(x, 0, i, out=ws.view(1, p, c_in))
+                torch.mm(g.t(), xi, out=gw[:, k])
+            if gx is not None:
+                if narrow:
+                    y = torch.mm(weight[:, k].t(), g.t(), out=ws.view(2, c_in, p)).t()
+                else:
+                    y = torch.mm(g, weight[:, k], out=ws.view(2, p, c_in))
+                _scatter_add(gx, i, y)
         return gx, gw, None
-
-
-def krsc_to_kio(weight: Tensor) -> Tensor:
-    """spconv KRSC weight ``[C_out, k0..k3, C_in]`` -> ``[K, C_in, C_out]`` (same kernel order)."""
-    c_out, c_in = weight.shape[0], weight.shape[-1]
-    # contiguous: per-offset matmuls on a strided view are several times slower
-    return weight.reshape(c_out, -1, c_in).permute(1, 2, 0).contiguous()
 
 
 def sparse_conv(x: Tensor, weight_krsc: Tensor, kmap: KernelMap) -> Tensor:
     """Apply a sparse conv; autocast-aware (casts to the autocast dtype, like ``custom_fwd``)."""
     device_type = x.device.type
-    w = krsc_to_kio(weight_krsc)
+    c_out, c_in = weight_krsc.shape[0], weight_krsc.shape[-1]
+    w = weight_krsc.reshape(c_out, -1, c_in)  # (C_out, K, C_in): a view of the parameter
     if torch.is_autocast_enabled(device_type):
         dtype = torch.get_autocast_dtype(device_type)
         x, w = x.to(dtype), w.to(dtype)
