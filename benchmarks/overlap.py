@@ -7,11 +7,13 @@ Simulates 13 keyframes (2 Hz) of the synthetic street, builds the 4D sample of k
 * points per scan, coplanar pairs found and samples per class (before / after capping);
 * seconds per keyframe of the fast path (pencil-window search; the pipeline's compute_entry and
   temporal_overlap with sorted output), run in a child process whose peak RSS is reported;
-* the vectorized all-pairs brute force (the authors' approach: every current beam against every
-  adjacent beam in chunks, then the same sample formulas), timed on one adjacent scan and scaled
-  to 12, and whether it finds exactly the same pairs;
+* the vectorized all-pairs approach (the authors': every current beam against every adjacent
+  beam in chunks, then the samples of every coplanar pair), timed on the largest adjacent scan,
+  against temporal_overlap on the same pair (best of three), with checks that both find the same
+  pairs and the same samples; and the per-keyframe estimate (x12 against the pipeline's entry);
 * the cache entry size at the default caps.
-Targets (issue 4): >= 20x faster than the brute force, < 5 s per keyframe, < 2 GB, <= 4 MB/keyframe.
+Targets: >= 50x faster than the all-pairs approach on the same pair (issue 15), < 5 s per
+keyframe, < 2 GB, <= 4 MB/keyframe (issue 4).
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ from topmos.data.overlap_cache import PreprocessSettings, compute_entry, encode_
 from topmos.data.sample import SampleBuilder  # noqa: E402
 from topmos.data.simulator import simulate_keyframes  # noqa: E402
 from topmos.geometry.overlap import (  # noqa: E402
+    DEGENERATE_M2,
     LABEL_NAMES,
     PARALLEL_EPS,
     coplanar_pairs,
@@ -61,6 +64,75 @@ def brute_force_pairs(
         out_i.append(i + r0)
         out_j.append(j)
     return np.concatenate(out_i), np.concatenate(out_j)
+
+
+def all_pairs_samples(
+    cur: np.ndarray,
+    adj: np.ndarray,
+    a: np.ndarray,
+    theta: float,
+    i: np.ndarray,
+    j: np.ndarray,
+    lam: float = 0.9,
+    rmax: float = 100.0,
+    wmin: float = 0.1,
+) -> dict[str, np.ndarray]:
+    """The samples of every coplanar pair (i, j), vectorized, written from the conventions
+    (docs/overlap.md) the way the all-pairs approach computes them: every pair's centre-line
+    crossing from the cross products, then the filters (no pre-selection)."""
+    p_i, p_j = cur.astype(np.float64)[i], adj.astype(np.float64)[j]
+    r_i = np.linalg.norm(p_i, axis=1)
+    d_i = p_i / r_i[:, None]
+    r_j = np.linalg.norm(p_j - a, axis=1)
+    d_j = (p_j - a) / r_j[:, None]
+    c = np.einsum("kc,kc->k", d_i, d_j)
+    m = np.cross(d_i, d_j)
+    m2 = np.einsum("kc,kc->k", m, m)
+    ok = m2 > DEGENERATE_M2
+    with np.errstate(divide="ignore", invalid="ignore"):
+        s_q = np.einsum("kc,kc->k", np.cross(a, d_j), m) / m2
+    wide = np.arccos(np.clip(c, -1.0, 1.0)) > theta
+    sc1, k2 = np.flatnonzero(ok & wide), np.flatnonzero(ok & ~wide)  # scenario 1 / 2 pairs
+    alpha = np.arctan2(np.sqrt(m2[k2]), c[k2])
+    S, T = np.sin(alpha / 2.0), np.tan(theta / 2.0)
+    sq2 = s_q[k2]
+    b = (sq2 * (S + T) - np.linalg.norm(sq2[:, None] * d_i[k2] - a, axis=1) * T) / (S + 2.0 * T)
+    s1, s2 = r_i[k2], np.einsum("kc,kc->k", p_j[k2], d_i[k2])
+    rows, dist, scen = [sc1], [s_q[sc1]], [np.ones(len(sc1), np.uint8)]
+    for x in (s1, s2, 0.5 * (s1 + s2), 0.5 * (s1 + sq2), 0.5 * (s2 + sq2)):
+        inside = np.flatnonzero((x >= b) & (x <= sq2))
+        rows.append(k2[inside])
+        dist.append(x[inside])
+        scen.append(np.full(len(inside), 2, np.uint8))
+    k, s = np.concatenate(rows), np.concatenate(dist)
+    u = np.einsum("kc,kc->k", s[:, None] * d_i[k] - a, d_j[k])
+    with np.errstate(over="ignore"):
+        w = np.where(u <= r_j[k], 1.0, np.exp(-(u - r_j[k])))
+    keep = (s >= 0) & (s <= rmax) & (u >= 0) & (u <= rmax) & (w >= wmin)
+    label = np.where(u < r_j[k], 0, np.where(w >= lam, 1, 2)).astype(np.uint8)
+    return {
+        "beam_index": i[k][keep],
+        "adjacent_index": j[k][keep],
+        "distance": s[keep].astype(np.float32),
+        "label": label[keep],
+        "confidence": w[keep].astype(np.float32),
+        "scenario": np.concatenate(scen)[keep],
+    }
+
+
+def same_samples(fast, ref: dict[str, np.ndarray]) -> str:
+    """Compare as sets ordered by (beam, adjacent, distance): exact indices, labels, scenarios."""
+    f = {k: getattr(fast, k) for k in ref}
+    fo = np.lexsort((f["distance"], f["adjacent_index"], f["beam_index"]))
+    ro = np.lexsort((ref["distance"], ref["adjacent_index"], ref["beam_index"]))
+    if len(fo) != len(ro):
+        return f"NO ({len(fo):,} vs {len(ro):,} samples)"
+    for k in ("beam_index", "adjacent_index", "label", "scenario"):
+        if not np.array_equal(f[k][fo], ref[k][ro]):
+            return f"NO ({k} differs)"
+    dd = float(np.abs(f["distance"][fo] - ref["distance"][ro]).max(initial=0.0))
+    dw = float(np.abs(f["confidence"][fo] - ref["confidence"][ro]).max(initial=0.0))
+    return f"yes ({len(fo):,} samples; max |distance diff| {dd:.1e} m, |confidence diff| {dw:.1e})"
 
 
 def _fast_child(sample, theta, settings, q) -> None:
@@ -145,25 +217,33 @@ def main() -> None:
     t0 = time.perf_counter()
     bi, bj = brute_force_pairs(cur, adj0.points, adj0.origin, theta)
     t_bf_pairs = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    ref = all_pairs_samples(cur, adj0.points, adj0.origin, theta, bi, bj)
+    t_bf_samples = time.perf_counter() - t0
     fi, fj = coplanar_pairs(cur, adj0.points, adj0.origin, theta)
     same = np.array_equal(bi, fi) and np.array_equal(bj, fj)
-    # the samples of the found pairs cost the same in both approaches: time them once
-    t0 = time.perf_counter()
-    temporal_overlap(cur, adj0.points, adj0.origin, theta, sort=False)
-    t_one_fast = time.perf_counter() - t0
-    t0 = time.perf_counter()
-    coplanar_pairs(cur, adj0.points, adj0.origin, theta, sort=False)
-    t_one_pairs = time.perf_counter() - t0
-    t_samples = max(t_one_fast - t_one_pairs, 0.0)
-    bf_keyframe = 12 * (t_bf_pairs + t_samples)
-    print(f"brute force, one adjacent scan ({len(cur)} x {len(adj0.points)} beam pairs):")
+    t_one_pairs = t_one_fast = np.inf
+    for _ in range(3):  # best of three: the machine may be shared
+        t0 = time.perf_counter()
+        coplanar_pairs(cur, adj0.points, adj0.origin, theta, sort=False)
+        t_one_pairs = min(t_one_pairs, time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        fast = temporal_overlap(cur, adj0.points, adj0.origin, theta, sort=False)
+        t_one_fast = min(t_one_fast, time.perf_counter() - t0)
+    t_bf = t_bf_pairs + t_bf_samples
+    print(f"all-pairs approach, one adjacent scan ({len(cur)} x {len(adj0.points)} beam pairs):")
     print(
-        f"  all-pairs search {t_bf_pairs:.2f} s vs pencil window {t_one_pairs:.3f} s "
+        f"  search {t_bf_pairs:.2f} s vs pencil window {t_one_pairs:.3f} s "
         f"({t_bf_pairs / max(t_one_pairs, 1e-9):.0f}x); same pairs: {same} ({len(bi):,})"
     )
     print(
-        f"  per keyframe (x12, + the same sample computation): brute force {bf_keyframe:.1f} s, "
-        f"fast {t_entry:.2f} s -> {bf_keyframe / t_entry:.1f}x faster"
+        f"  search + samples of every coplanar pair {t_bf:.2f} s ({t_bf_samples:.2f} s samples) "
+        f"vs temporal_overlap {t_one_fast:.3f} s -> {t_bf / t_one_fast:.1f}x faster on the same pair"
+    )
+    print(f"  same samples: {same_samples(fast, ref)}")
+    print(
+        f"  per keyframe (x12): all-pairs {12 * t_bf:.1f} s, fast {t_entry:.2f} s "
+        f"(pipeline, 12 scans + capping) -> {12 * t_bf / t_entry:.1f}x faster"
     )
 
 

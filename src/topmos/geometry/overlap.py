@@ -60,6 +60,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
+import numba as nb
 import numpy as np
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, 2
@@ -431,68 +432,120 @@ def _moving_samples(
     rmax = labeller.rmax
     w_cut = -np.log(labeller.wmin) + 1e-9  # w >= wmin <=> u - r_j <= -ln(wmin), with slack
 
+    chunks = _chunks(counts, chunk_size)
+    cap = max(int(counts[j0:j1].sum()) for j0, j1 in chunks)
+    bufs = _ChunkBuffers(cap)
+    d_i, d_j = np.ascontiguousarray(b.d_i), np.ascontiguousarray(b.d_j)
     parts: list[_Part] = []
-    for j0, j1 in _chunks(counts, chunk_size):
-        owner, pos = _expand(lo[j0:j1], counts[j0:j1])
-        jj = owner + j0
-        gx, gy = x_j.take(jj), y_j.take(jj)
-        ui, vi = ue.take(pos), ve.take(pos)
-        coplanar = np.abs(vi * gx - ui * gy) <= tol_e.take(pos)  # the exact test, every candidate
+    for j0, j1 in chunks:
+        n1, n2 = _moving_chunk(
+            lo, hi, j0, j1, x_j, y_j, al_j, b.r_j, ue, ve, ale, tol_e, cur_ext, d_i, d_j,
+            a, a_norm, cos_t, theta, rmax, w_cut, pairs_only, *bufs.arrays,
+        )  # fmt: skip
         if pairs_only:
-            k = np.flatnonzero(coplanar)
-            parts.append((b.idx_i[cur_ext[pos[k]]], b.idx_j[jj[k]]))  # type: ignore[arg-type]
+            parts.append((b.idx_i[bufs.i[:n1]], b.idx_j[bufs.j[:n1]]))  # type: ignore[arg-type]
             continue
-        ga = al_j.take(jj)
-        ai = ale.take(pos)
-        c = ai * ga + ui * gx + vi * gy  # d_i . d_j
-        sc1 = c < cos_t  # alpha > theta, with arccos itself near the boundary
-        band = np.flatnonzero(np.abs(c - cos_t) < _ARCCOS_BAND)
-        sc1[band] = np.arccos(np.clip(c[band], -1.0, 1.0)) > theta
-        # Scenario 1: (a x d_j).(d_i x d_j) = a.d_i - (a.d_j)(d_i.d_j) and |m|^2 = 1 - c^2,
-        # well conditioned since alpha > theta.
-        aj = a_norm * ga  # a . d_j
-        m2 = 1.0 - c * c
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = (a_norm * ai - aj * c) / m2
-        u = s * c - aj
-        rj = b.r_j.take(jj)
-        # Cheap, conservative pre-selection before the per-sample work (most coplanar pairs
-        # cross behind one of the sensors); the labeller applies the exact filters again.
-        # Nearly antiparallel pairs always go on: their s is recomputed below.
-        anti_m = m2 < _ANTIPARALLEL_M2
-        pre = (s >= 0.0) & (s <= rmax) & (u >= 0.0) & (u <= rmax) & (u - rj <= w_cut)
-        k1 = np.flatnonzero(coplanar & sc1 & (pre | anti_m))
-        s1, c1, aj1 = s.take(k1), c.take(k1), aj.take(k1)
-        anti = np.flatnonzero(anti_m.take(k1))
-        if len(anti):
-            # 1 - c^2 loses precision here: |m|^2 and s_q from the cross product (as scenario 2)
-            di_a = b.d_i[cur_ext.take(pos.take(k1[anti]))]
-            dj_a = b.d_j[jj.take(k1[anti])]
-            m = np.cross(di_a, dj_a)
-            m2a = np.einsum("kc,kc->k", m, m)
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s1[anti] = np.einsum("kc,kc->k", np.cross(a, dj_a), m) / m2a
-            s1[anti[m2a <= DEGENERATE_M2]] = np.nan  # parallel centre lines: skipped
-        u1 = s1 * c1 - aj1
-        keep, label, w = labeller(s1, u1, rj.take(k1))
+        # scenario 1: the pre-selected candidates, exact filters and labels as before
+        s1 = bufs.s[:n1]
+        keep, label, w = labeller(s1, bufs.u[:n1], bufs.r[:n1])
         kk = np.flatnonzero(keep)
-        k1 = k1.take(kk)
         parts.append(
             (
-                b.idx_i.take(cur_ext.take(pos.take(k1))),
-                b.idx_j.take(jj.take(k1)),
-                np.zeros(len(k1), np.int8),
+                b.idx_i.take(bufs.i.take(kk)),
+                b.idx_j.take(bufs.j.take(kk)),
+                np.zeros(len(kk), np.int8),
                 s1.take(kk),
                 label.take(kk),
                 w.take(kk),
                 1,
             )
         )
-        k2 = np.flatnonzero(coplanar & ~sc1)
-        parts += _scenario2_samples(
-            b, cur_ext.take(pos[k2]), jj[k2], c[k2], theta, labeller, static=False
-        )
+        # scenario 2 pairs were written from the end of the buffers: reverse to candidate order
+        i2, j2, c2 = (x[n2:][::-1].copy() for x in (bufs.i, bufs.j, bufs.s))
+        parts += _scenario2_samples(b, i2, j2, c2, theta, labeller, static=False)
     return parts
+
+
+class _ChunkBuffers:
+    """Output buffers of :func:`_moving_chunk`, reused by every chunk of one scan pair."""
+
+    def __init__(self, cap: int) -> None:
+        self.i = np.empty(cap, np.int64)  # current beam (index into the _Beams arrays)
+        self.j = np.empty(cap, np.int64)  # adjacent beam
+        self.s = np.empty(cap)  # scenario 1: distance s; scenario 2: d_i . d_j
+        self.u = np.empty(cap)  # scenario 1: distance along the adjacent beam
+        self.r = np.empty(cap)  # scenario 1: r_j
+
+    @property
+    def arrays(self) -> tuple[np.ndarray, ...]:
+        return self.i, self.j, self.s, self.u, self.r
+
+
+@nb.njit(cache=True, nogil=True, error_model="numpy")
+def _moving_chunk(
+    lo, hi, j0, j1, x_j, y_j, al_j, r_j, ue, ve, ale, tol_e, cur_ext, d_i, d_j,
+    a, a_norm, cos_t, theta, rmax, w_cut, pairs_only, out_i, out_j, out_s, out_u, out_r,
+):  # fmt: skip
+    """Candidates of adjacent beams ``j0 .. j1 - 1``: exact coplanarity test, then scenario 1
+    arithmetic and the pre-selection (in the same floating-point operations as the formulas in
+    :func:`_moving_samples`' docstring), one pass without temporaries.
+
+    Writes the pre-selected scenario-1 samples (current beam, adjacent beam, s, u, r_j) to the
+    front of the buffers and the scenario-2 pairs (current beam, adjacent beam, d_i . d_j) to the
+    back, both in candidate order (the back one reversed); ``pairs_only``: the coplanar pairs to
+    the front. Returns (number at the front, first index used at the back).
+    """
+    n1 = 0
+    n2 = out_i.shape[0]
+    for j in range(j0, j1):
+        gx, gy, ga, rj = x_j[j], y_j[j], al_j[j], r_j[j]
+        aj = a_norm * ga  # a . d_j
+        for pos in range(lo[j], hi[j]):
+            ui, vi = ue[pos], ve[pos]
+            if not abs(vi * gx - ui * gy) <= tol_e[pos]:  # the exact test, every candidate
+                continue
+            ci = cur_ext[pos]
+            if pairs_only:
+                out_i[n1], out_j[n1] = ci, j
+                n1 += 1
+                continue
+            ai = ale[pos]
+            c = ai * ga + ui * gx + vi * gy  # d_i . d_j
+            sc1 = c < cos_t  # alpha > theta, with arccos itself near the boundary
+            if abs(c - cos_t) < _ARCCOS_BAND:
+                sc1 = np.arccos(min(max(c, -1.0), 1.0)) > theta
+            if not sc1:
+                n2 -= 1
+                out_i[n2], out_j[n2], out_s[n2] = ci, j, c
+                continue
+            # (a x d_j).(d_i x d_j) = a.d_i - (a.d_j)(d_i.d_j) and |m|^2 = 1 - c^2, well
+            # conditioned since alpha > theta
+            m2 = 1.0 - c * c
+            s = (a_norm * ai - aj * c) / m2
+            u = s * c - aj
+            # cheap, conservative pre-selection (most coplanar pairs cross behind one of the
+            # sensors); the labeller applies the exact filters again. Nearly antiparallel pairs
+            # always go on: their s is recomputed from the cross products.
+            anti = m2 < _ANTIPARALLEL_M2
+            if not (
+                anti or (s >= 0.0 and s <= rmax and u >= 0.0 and u <= rmax and u - rj <= w_cut)
+            ):
+                continue
+            if anti:
+                m_0 = d_i[ci, 1] * d_j[j, 2] - d_i[ci, 2] * d_j[j, 1]
+                m_1 = d_i[ci, 2] * d_j[j, 0] - d_i[ci, 0] * d_j[j, 2]
+                m_2 = d_i[ci, 0] * d_j[j, 1] - d_i[ci, 1] * d_j[j, 0]
+                q_0 = a[1] * d_j[j, 2] - a[2] * d_j[j, 1]  # a x d_j
+                q_1 = a[2] * d_j[j, 0] - a[0] * d_j[j, 2]
+                q_2 = a[0] * d_j[j, 1] - a[1] * d_j[j, 0]
+                m2a = (m_0 * m_0 + m_2 * m_2) + m_1 * m_1  # numpy einsum's summation order
+                s = ((q_0 * m_0 + q_2 * m_2) + q_1 * m_1) / m2a
+                if m2a <= DEGENERATE_M2:
+                    s = np.nan  # parallel centre lines: skipped
+                u = s * c - aj
+            out_i[n1], out_j[n1], out_s[n1], out_u[n1], out_r[n1] = ci, j, s, u, rj
+            n1 += 1
+    return n1, n2
 
 
 def _static_samples(
