@@ -60,8 +60,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass, fields
 
-import numba as nb
 import numpy as np
+
+from topmos.jit import lazy_njit
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, 2
 LABEL_NAMES = ("free", "occupied", "unknown")
@@ -481,7 +482,7 @@ class _ChunkBuffers:
         return self.i, self.j, self.s, self.u, self.r
 
 
-@nb.njit(cache=True, nogil=True, error_model="numpy")
+@lazy_njit(cache=True, nogil=True, error_model="numpy")
 def _moving_chunk(
     lo, hi, j0, j1, x_j, y_j, al_j, r_j, ue, ve, ale, tol_e, cur_ext, d_i, d_j,
     a, a_norm, cos_t, theta, rmax, w_cut, pairs_only, out_i, out_j, out_s, out_u, out_r,

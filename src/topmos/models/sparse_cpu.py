@@ -26,68 +26,66 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from topmos.jit import lazy_njit
+
 NUMBA_AVAILABLE: bool = importlib.util.find_spec("numba") is not None
 SCATTER_DTYPES = (torch.float32, torch.float64)
 
-if NUMBA_AVAILABLE:
-    import numba as nb
 
-    @nb.njit(cache=True, nogil=True)
-    def _merge_join(
-        skeys: np.ndarray,
-        perm: np.ndarray,
-        dkeys: np.ndarray,
-        groups: np.ndarray,
-        start: np.ndarray,
-        ins: np.ndarray,
-        outs: np.ndarray,
-        fill: bool,
-    ) -> np.ndarray:
-        """Count (``fill=False``) or write the pairs of every offset; see :func:`subm_pairs`."""
-        n = skeys.shape[0]
-        counts = np.zeros(dkeys.shape[0], np.int64)
-        for g in range(groups.shape[0] - 1):
-            ja, jb = groups[g], groups[g + 1]
-            lo, hi = dkeys[ja], dkeys[jb - 1]
-            table = np.full(hi - lo + 1, -1, np.int64)  # key delta -> offset
-            for j in range(ja, jb):
-                table[dkeys[j] - lo] = j
-            p = 0
-            for o in range(n):
-                q = skeys[o] + lo
-                while p < n and skeys[p] < q:
-                    p += 1
-                r = p
-                while r < n and skeys[r] - skeys[o] <= hi:
-                    j = table[skeys[r] - q]
-                    if j >= 0:
-                        if fill:
-                            w = start[j] + counts[j]
-                            ins[w] = perm[r]
-                            outs[w] = perm[o]
-                        counts[j] += 1
-                    r += 1
-        return counts
+@lazy_njit(cache=True, nogil=True)
+def _merge_join(
+    skeys: np.ndarray,
+    perm: np.ndarray,
+    dkeys: np.ndarray,
+    groups: np.ndarray,
+    start: np.ndarray,
+    ins: np.ndarray,
+    outs: np.ndarray,
+    fill: bool,
+) -> np.ndarray:
+    """Count (``fill=False``) or write the pairs of every offset; see :func:`subm_pairs`."""
+    n = skeys.shape[0]
+    counts = np.zeros(dkeys.shape[0], np.int64)
+    for g in range(groups.shape[0] - 1):
+        ja, jb = groups[g], groups[g + 1]
+        lo, hi = dkeys[ja], dkeys[jb - 1]
+        table = np.full(hi - lo + 1, -1, np.int64)  # key delta -> offset
+        for j in range(ja, jb):
+            table[dkeys[j] - lo] = j
+        p = 0
+        for o in range(n):
+            q = skeys[o] + lo
+            while p < n and skeys[p] < q:
+                p += 1
+            r = p
+            while r < n and skeys[r] - skeys[o] <= hi:
+                j = table[skeys[r] - q]
+                if j >= 0:
+                    if fill:
+                        w = start[j] + counts[j]
+                        ins[w] = perm[r]
+                        outs[w] = perm[o]
+                    counts[j] += 1
+                r += 1
+    return counts
 
-    @nb.njit(cache=True, nogil=True)
-    def _scatter_rows(
-        out: np.ndarray, src: np.ndarray, index: np.ndarray
-    ) -> None:  # pragma: no cover
-        p, c = src.shape
-        for r in range(p):
-            o = index[r]
-            for j in range(c):
-                out[o, j] += src[r, j]
 
-    @nb.njit(cache=True, nogil=True)
-    def _scatter_cols(
-        out: np.ndarray, src_t: np.ndarray, index: np.ndarray
-    ) -> None:  # pragma: no cover
-        c, p = src_t.shape
-        for r in range(p):
-            o = index[r]
-            for j in range(c):
-                out[o, j] += src_t[j, r]
+@lazy_njit(cache=True, nogil=True)
+def _scatter_rows(out: np.ndarray, src: np.ndarray, index: np.ndarray) -> None:
+    p, c = src.shape
+    for r in range(p):
+        o = index[r]
+        for j in range(c):
+            out[o, j] += src[r, j]
+
+
+@lazy_njit(cache=True, nogil=True)
+def _scatter_cols(out: np.ndarray, src_t: np.ndarray, index: np.ndarray) -> None:
+    c, p = src_t.shape
+    for r in range(p):
+        o = index[r]
+        for j in range(c):
+            out[o, j] += src_t[j, r]
 
 
 def subm_pairs(
