@@ -88,6 +88,20 @@ def _scatter_cols(out: np.ndarray, src_t: np.ndarray, index: np.ndarray) -> None
             out[o, j] += src_t[j, r]
 
 
+@lazy_njit(cache=True, nogil=True)
+def _scatter_blocks(
+    out: np.ndarray, src: np.ndarray, index: np.ndarray, blocks: np.ndarray
+) -> None:
+    c = out.shape[1]
+    for b in range(blocks.shape[0] - 1):
+        r0, r1 = blocks[b], blocks[b + 1]
+        base, n = r0 * c, r1 - r0
+        for r in range(r0, r1):
+            o = index[r]
+            for j in range(c):
+                out[o, j] += src[base + j * n + (r - r0)]
+
+
 def subm_pairs(
     skeys: Tensor, perm: Tensor, dkeys: Tensor, groups: Sequence[int]
 ) -> tuple[list[int], Tensor, Tensor]:
@@ -115,6 +129,14 @@ def subm_pairs(
     outs = np.empty(total, np.int64)
     _merge_join(sk, pm, dk, gr, start, ins, outs, True)
     return counts.tolist(), torch.from_numpy(ins), torch.from_numpy(outs)
+
+
+def scatter_add_blocks(out: Tensor, index: Tensor, src: Tensor, blocks: Sequence[int]) -> None:
+    """``out[index[r]] += y[r]`` where ``y`` is stored as consecutive transposed blocks: rows
+    ``blocks[b] : blocks[b + 1]`` of ``y`` are the (C, n_b) block at ``src[blocks[b] * C:]``."""
+    if index.shape[0] == 0:
+        return
+    _scatter_blocks(out.numpy(), src.numpy(), index.numpy(), np.asarray(blocks, dtype=np.int64))
 
 
 def can_scatter(out: Tensor) -> bool:

@@ -48,13 +48,65 @@ class KernelMap:
     out_idx: list[Tensor]
     n_out: int
     identity: int = -1
+    _flat: FlatMap | None = field(default=None, repr=False, compare=False)
 
     def transposed(self, n_in: int) -> KernelMap:
         """The map with inputs and outputs swapped (for the transposed conv); ``n_in`` = new n_out."""
-        return KernelMap(self.out_idx, self.in_idx, n_in, self.identity)
+        t = KernelMap(self.out_idx, self.in_idx, n_in, self.identity)
+        if self._flat is not None:
+            f = self._flat
+            t._flat = FlatMap(f.out_all, f.in_all, f.starts, f.active)
+        return t
 
     def num_pairs(self) -> int:
         return int(sum(int(i.numel()) for i in self.in_idx))
+
+    def flat(self) -> FlatMap:
+        """The non-identity pairs concatenated in offset order (built once, cached)."""
+        if self._flat is None:
+            ks = [k for k in range(len(self.in_idx)) if k != self.identity]
+            sizes = [int(self.in_idx[k].numel()) for k in ks]
+            starts = [0] * len(self.in_idx) + [0]
+            pos = 0
+            for k in range(len(self.in_idx)):
+                starts[k] = pos
+                if k != self.identity:
+                    pos += int(self.in_idx[k].numel())
+            starts[-1] = pos
+            empty = torch.empty(0, dtype=torch.int64, device=self.in_idx[0].device)
+            cat = lambda xs: torch.cat(xs) if xs else empty  # noqa: E731
+            self._flat = FlatMap(
+                cat([self.in_idx[k] for k in ks]),
+                cat([self.out_idx[k] for k in ks]),
+                starts,
+                [k for k, n in zip(ks, sizes, strict=True) if n > 0],
+            )
+        return self._flat
+
+
+@dataclass
+class FlatMap:
+    """``in_all`` / ``out_all``: (P,) pairs of the non-identity offsets in offset order; offset k's
+    pairs are rows ``starts[k] : starts[k + 1]``; ``active``: the offsets with pairs."""
+
+    in_all: Tensor
+    out_all: Tensor
+    starts: list[int]
+    active: list[int]
+
+    def groups(self, max_rows: int) -> list[list[int]]:
+        """Consecutive active offsets in runs of at most ``max_rows`` pairs (or one offset)."""
+        out: list[list[int]] = []
+        rows = 0
+        for k in self.active:
+            n = self.starts[k + 1] - self.starts[k]
+            if out and rows + n <= max_rows:
+                out[-1].append(k)
+                rows += n
+            else:
+                out.append([k])
+                rows = n
+        return out
 
 
 @dataclass
@@ -212,51 +264,107 @@ def _scatter_add(out: Tensor, index: Tensor, src: Tensor) -> None:
         out.index_add_(0, index, src)
 
 
-class _Workspace:
-    """Flat buffers reused by every offset of one conv call (no fresh pages per offset)."""
-
-    def __init__(self, like: Tensor, rows: int, *widths: int) -> None:
-        self.bufs = [like.new_empty(rows * w) for w in widths]
-
-    def view(self, slot: int, rows: int, cols: int) -> Tensor:
-        return self.bufs[slot][: rows * cols].view(rows, cols)
+GROUP_FLOATS = 1 << 21  # gather / GEMM-output buffer per group of offsets (8 MB in fp32)
 
 
-def _max_pairs(kmap: KernelMap) -> int:
-    return max((int(i.numel()) for k, i in enumerate(kmap.in_idx) if k != kmap.identity), default=0)
+def _scatter_add(out: Tensor, index: Tensor, src: Tensor, blocks: list[int] | None) -> None:
+    """``out[index] += src`` (repeats allowed). ``blocks``: ``src`` is the flat concatenation of
+    (C, P_b) blocks with row bounds ``blocks`` (the transposed GEMM outputs)."""
+    if blocks is None:
+        if sparse_cpu.can_scatter(out) and src.dtype == out.dtype:
+            sparse_cpu.scatter_add_rows(out, index, src)
+        else:
+            out.index_add_(0, index, src)
+        return
+    c = out.shape[1]
+    if sparse_cpu.can_scatter(out) and src.dtype == out.dtype:
+        sparse_cpu.scatter_add_blocks(out, index, src, blocks)
+        return
+    for a, b in zip(blocks[:-1], blocks[1:], strict=True):
+        out.index_add_(0, index[a:b], src[a * c : b * c].view(c, b - a).t())
+
+
+def _grouped(
+    x: Tensor,
+    rows: Tensor,
+    flat: FlatMap,
+    mats: list[Tensor],
+    c_out: int,
+    narrow: bool,
+    out: Tensor | None,
+    scatter_rows: Tensor,
+    gather_extra: Tensor | None = None,
+    extra_rows: Tensor | None = None,
+    each: Any = None,
+) -> None:
+    """For every group of offsets: gather ``x[rows]``, ``y_k = x_k @ mats[k]`` per offset (as the
+    transposed product ``(mats[k]^T x_k^T)^T`` when ``narrow``), ``out[scatter_rows] += y``
+    (skipped when ``out`` is None).
+
+    ``mats[k]``: (C_in, C_out) views. ``each(k, xg_k, extra_k)`` is called per offset with the
+    gathered rows and, if ``gather_extra`` is given, ``gather_extra[extra_rows]`` (the weight
+    gradient's second operand).
+    """
+    c_in = x.shape[1]
+    width = max(c_in, c_out, gather_extra.shape[1] if gather_extra is not None else 1)
+    max_rows = max(1, GROUP_FLOATS // width)
+    groups = flat.groups(max_rows)
+    if not groups:
+        return
+    st = flat.starts
+    cap = max(st[g[-1] + 1] - st[g[0]] for g in groups)
+    bx = x.new_empty(cap, c_in)
+    by = x.new_empty(cap * c_out)
+    be = gather_extra.new_empty(cap, gather_extra.shape[1]) if gather_extra is not None else None
+    for g in groups:
+        r0, r1 = st[g[0]], st[g[-1] + 1]
+        n = r1 - r0
+        xg = torch.index_select(x, 0, rows[r0:r1], out=bx[:n])
+        eg = None
+        if gather_extra is not None and extra_rows is not None and be is not None:
+            eg = torch.index_select(gather_extra, 0, extra_rows[r0:r1], out=be[:n])
+        for k in g:
+            a, b = st[k] - r0, st[k + 1] - r0
+            if each is not None:
+                each(k, xg[a:b], None if eg is None else eg[a:b])
+            if out is None:
+                continue
+            if narrow:  # MKL is slow for (P, <= 8) outputs: (C_out, C_in) x (C_in, P) instead
+                torch.mm(mats[k].t(), xg[a:b].t(), out=by[a * c_out : b * c_out].view(c_out, b - a))
+            else:
+                torch.mm(xg[a:b], mats[k], out=by[a * c_out : b * c_out].view(b - a, c_out))
+        if out is None:
+            continue
+        if narrow:
+            blocks = [st[k] - r0 for k in g] + [n]
+            _scatter_add(out, scatter_rows[r0:r1], by[: n * c_out], blocks)
+        else:
+            _scatter_add(out, scatter_rows[r0:r1], by[: n * c_out].view(n, c_out), None)
 
 
 class SparseConvFunction(torch.autograd.Function):
     """``out[o] = sum_k sum_{(i, o) in map_k} W[:, k] x[i]`` with W as (C_out, K, C_in) (KRSC).
 
     A custom Function (not plain autograd) so backward does not allocate one (N, C) zero tensor per
-    offset: ``gW[:, k] = g[o_k]^T x[i_k]`` and ``gx[i_k] += g[o_k] W[:, k]``. Per offset: gather
-    into a reused buffer, one GEMM into a reused buffer, scatter-add (race-free, see
-    :mod:`topmos.models.sparse_cpu`). The weight is used in the parameter's own KRSC layout (BLAS
-    reads the strided per-offset slices), so no copy of it is made.
+    offset: ``gW[:, k] = g[o_k]^T x[i_k]`` and ``gx[i_k] += g[o_k] W[:, k]``. Offsets are processed
+    in groups of a few MB: one gather of all their input rows into a reused buffer, one GEMM per
+    offset into a reused buffer, one scatter-add (see :mod:`topmos.models.sparse_cpu`); the SubM
+    centre is a plain GEMM. The weight is used in the parameter's own KRSC layout (BLAS reads the
+    strided per-offset slices), so no copy of it is made.
     """
 
     @staticmethod
     def forward(ctx: Any, x: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:  # type: ignore[override]
         ctx.save_for_backward(x, weight)
         ctx.kmap = kmap
-        c_out, _, c_in = weight.shape
-        narrow = c_out <= NARROW
+        c_out = weight.shape[0]
+        mats = weight.permute(1, 2, 0).unbind(0)  # (C_in, C_out) views
         if kmap.identity >= 0:
-            out = x @ weight[:, kmap.identity].t()
+            out = x @ mats[kmap.identity]
         else:
             out = x.new_zeros(kmap.n_out, c_out)
-        ws = _Workspace(x, _max_pairs(kmap), c_in, c_out)
-        for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
-            p = int(i.numel())
-            if k == kmap.identity or p == 0:
-                continue
-            xg = torch.index_select(x, 0, i, out=ws.view(0, p, c_in))
-            if narrow:  # (C_out, C_in) x (C_in, P): MKL is slow for (P, <= 8) outputs
-                y = torch.mm(weight[:, k], xg.t(), out=ws.view(1, c_out, p)).t()
-            else:
-                y = torch.mm(xg, weight[:, k].t(), out=ws.view(1, p, c_out))
-            _scatter_add(out, o, y)
+        flat = kmap.flat()
+        _grouped(x, flat.in_all, flat, mats, c_out, c_out <= NARROW, out, flat.out_all)
         return out
 
     @staticmethod
@@ -265,32 +373,27 @@ class SparseConvFunction(torch.autograd.Function):
         kmap: KernelMap = ctx.kmap
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        c_out, _, c_in = weight.shape
-        narrow = c_in <= NARROW
+        c_in = weight.shape[2]
+        mats = weight.unbind(1)  # (C_out, C_in) views: g @ W[:, k]
+        c = kmap.identity
         gx = None
         if need_x:
-            if kmap.identity >= 0:
-                gx = grad_out @ weight[:, kmap.identity]
-            else:
-                gx = x.new_zeros(x.shape)
+            gx = grad_out @ mats[c] if c >= 0 else x.new_zeros(x.shape)
         gw = torch.zeros_like(weight) if need_w else None
-        if gw is not None and kmap.identity >= 0:
-            torch.mm(grad_out.t(), x, out=gw[:, kmap.identity])
-        ws = _Workspace(x, _max_pairs(kmap), c_out, c_in, c_in)
-        for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
-            p = int(i.numel())
-            if k == kmap.identity or p == 0:
-                continue
-            g = torch.index_select(grad_out, 0, o, out=ws.view(0, p, c_out))
-            if gw is not None:
-                xi = torch.index_select(x, 0, i, out=ws.view(1, p, c_in))
-                torch.mm(g.t(), xi, out=gw[:, k])
-            if gx is not None:
-                if narrow:
-                    y = torch.mm(weight[:, k].t(), g.t(), out=ws.view(2, c_in, p)).t()
-                else:
-                    y = torch.mm(g, weight[:, k], out=ws.view(2, p, c_in))
-                _scatter_add(gx, i, y)
+        if gw is not None and c >= 0:
+            torch.mm(grad_out.t(), x, out=gw[:, c])
+        flat = kmap.flat()
+        each = None
+        if gw is not None:
+
+            def each(k: int, g_k: Tensor, x_k: Tensor | None) -> None:
+                torch.mm(g_k.t(), x_k, out=gw[:, k])
+
+        if gx is not None or gw is not None:
+            _grouped(
+                grad_out, flat.out_all, flat, mats, c_in, c_in <= NARROW, gx,
+                flat.in_all, x if gw is not None else None, flat.in_all, each,
+            )  # fmt: skip
         return gx, gw, None
 
 
