@@ -20,8 +20,11 @@ shared bench folder, in the venv that ``me_venv.sh`` builds, when it is present)
 engines back to back on the same voxels (centres ``(xyz + 0.5) * voxel`` with time index ``-t``),
 with the same protocol: loss ``mean(out^2)`` of the 128-d per-voxel output, one warm-up, median
 of 3 forward + backward (topmos's timer also includes the voxelization of the centres, ME's
-excludes building its coordinate map). It prints every run with the 1-minute load average and the ratio
-ME / topmos of each pair, then the medians over the repeats.
+excludes building its coordinate map). Every process gets OMP_NUM_THREADS / OPENBLAS_NUM_THREADS /
+MKL_NUM_THREADS = the thread count (ME's kernels have their own OpenMP runtime; ``--me-unpinned``
+runs ME as the shared script does). ``--before-src DIR`` also runs the engines from another src
+folder (before / after in one run). It prints every run with the 1-minute load average and the
+ratio ME / topmos of each pair, then the medians over the repeats.
 """
 
 from __future__ import annotations
@@ -192,6 +195,19 @@ def _me_python(me_venv: str | None) -> str | None:
     return None
 
 
+def me_env(threads: int, pinned: bool = True) -> dict[str, str]:
+    """Environment of an ME run. ME's CPU kernels use their own OpenMP runtime (and OpenBLAS its
+    own threads), which ``torch.set_num_threads`` in me_unet_bench.py does not reach: at
+    "1 thread" ME ran on both cores (user time twice the wall time). ``pinned`` sets
+    OMP_NUM_THREADS / OPENBLAS_NUM_THREADS / MKL_NUM_THREADS to ``threads``, so both engines get
+    the same cores; ``pinned=False`` runs ME as the shared script does."""
+    env = dict(os.environ)
+    if pinned:
+        for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
+            env[var] = str(threads)
+    return env
+
+
 def compare_me(args: argparse.Namespace) -> None:
     """ME and topmos back to back on the shared voxels; prints each pair's ratio and medians."""
     me_py = _me_python(args.me_venv)
@@ -207,29 +223,40 @@ def compare_me(args: argparse.Namespace) -> None:
                 if me_py is not None:
                     cmd = [me_py, str(me_script), args.voxels, ME_PLAN[plan], str(threads)]
                     load = os.getloadavg()[0]
-                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    proc = subprocess.run(
+                        cmd,
+                        capture_output=True,
+                        text=True,
+                        env=me_env(threads, not args.me_unpinned),
+                    )
                     m = re.search(r"median ([0-9.]+)s peak_rss ([0-9]+)MB", proc.stdout)
                     if proc.returncode != 0 or m is None:
                         print(f"ME {plan} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
                     else:
                         runs.append(("ME", float(m.group(1)), float(m.group(2)), load))
-                for engine in engines:
+                variants = [(e, e, None) for e in engines]
+                if args.before_src:
+                    variants += [(f"{e}-before", e, args.before_src) for e in engines]
+                for name, engine, src in variants:
                     cmd = [sys.executable, __file__, "--single-shared", "--engines", engine]
                     cmd += ["--plans", plan, "--voxels", args.voxels, "--threads", str(threads)]
                     cmd += ["--iters", str(args.iters)]
+                    env = me_env(threads)  # the same pinning for topmos (torch threads are set too)
+                    if src:
+                        env["PYTHONPATH"] = str(Path(src).resolve())
                     load = os.getloadavg()[0]
-                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    proc = subprocess.run(cmd, capture_output=True, text=True, env=env)
                     if proc.returncode != 0:
-                        print(f"{engine}/{plan} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+                        print(f"{name}/{plan} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
                         continue
                     r = json.loads(proc.stdout.strip().splitlines()[-1])
-                    runs.append((engine, r["total_s"], r["peak_mb"], load))
+                    runs.append((name, r["total_s"], r["peak_mb"], load))
                 me = next((x[1] for x in runs if x[0] == "ME"), None)
                 for name, sec, mb, load in runs:
                     rows.setdefault((threads, plan, name), []).append(sec)
                     ratio = f"  ME/this {me / sec:.2f}x" if me and name != "ME" else ""
                     print(
-                        f"rep {rep} threads {threads} {plan:6s} {name:7s} {sec:6.2f} s "
+                        f"rep {rep} threads {threads} {plan:6s} {name:14s} {sec:6.2f} s "
                         f"{mb:6.0f} MB  load {load:.2f}{ratio}",
                         flush=True,
                     )
@@ -238,7 +265,7 @@ def compare_me(args: argparse.Namespace) -> None:
         med = statistics.median(secs)
         me = rows.get((threads, plan, "ME"))
         ratio = f"  {statistics.median(me) / med:.2f}x" if me and name != "ME" else ""
-        print(f"threads {threads} {plan:6s} {name:7s} {med:6.2f} s (n={len(secs)}){ratio}")
+        print(f"threads {threads} {plan:6s} {name:14s} {med:6.2f} s (n={len(secs)}){ratio}")
 
 
 def main() -> None:
@@ -258,6 +285,16 @@ def main() -> None:
         "--threads-list", default="2,1", help="thread counts for --compare-me (e.g. 2,1)"
     )
     ap.add_argument("--repeats", type=int, default=1, help="--compare-me rounds")
+    ap.add_argument(
+        "--me-unpinned",
+        action="store_true",
+        help="run ME without OMP/OPENBLAS_NUM_THREADS (as the shared script; see me_env)",
+    )
+    ap.add_argument(
+        "--before-src",
+        default=None,
+        help="--compare-me: also run the engines from this src folder (e.g. a checkout of main)",
+    )
     ap.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--single-shared", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
