@@ -63,18 +63,28 @@ def test_merge_join_pairs_are_true_neighbours():
 
 @needs_numba
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
-@pytest.mark.parametrize("transposed", [False, True])
-def test_scatter_add_rows_equals_index_add(dtype, transposed):
+@pytest.mark.parametrize("split", [False, True])
+def test_scatter_add_equals_index_add(monkeypatch, dtype, split):
+    """Rows and transposed blocks, repeated output rows, serial and split over threads."""
+    if split:  # every call above the threshold: split over the threads by output range
+        monkeypatch.setattr(sparse_cpu, "PARALLEL_MIN_FLOATS", 1)
     g = torch.Generator().manual_seed(0)
     out = torch.randn(50, 6, generator=g, dtype=dtype)
-    index = torch.randperm(50, generator=g)[:30]
-    src = torch.randn(30, 6, generator=g, dtype=dtype)
-    if transposed:
-        src = src.t().contiguous().t()
-    ref = out.clone().index_add_(0, index, src)
+    index = torch.randint(0, 50, (90,), generator=g)
+    src = torch.randn(90, 6, generator=g, dtype=dtype)
+    ref = out.clone()
+    for r in range(90):  # serial reference, row order
+        ref[index[r]] += src[r]
     assert sparse_cpu.can_scatter(out)
-    sparse_cpu.scatter_add_rows(out, index, src)
-    torch.testing.assert_close(out, ref, atol=0, rtol=0)
+    rows = out.clone()
+    sparse_cpu.scatter_add_rows(rows, index, src)
+    assert torch.equal(rows, ref)
+    # the same rows as transposed blocks of 40 and 50 rows
+    blocks = [0, 40, 90]
+    flat = torch.cat([src[a:b].t().reshape(-1) for a, b in ((0, 40), (40, 90))])
+    blk = out.clone()
+    sparse_cpu.scatter_add_blocks(blk, index, flat, blocks)
+    assert torch.equal(blk, ref)
 
 
 def test_torch_engine_is_bit_identical_across_repeats_at_two_threads():

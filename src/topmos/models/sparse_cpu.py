@@ -9,10 +9,12 @@ Both are drop-in replacements for torch ops on CPU tensors, chosen by profile (d
 * :func:`scatter_add_rows` adds ``src`` rows into ``out[index]``: one tight loop, without the
   per-row dispatch of ``index_add_`` (10x faster for 8-wide rows).
 
-The kernels are serial on purpose: numba's OpenMP pool is a second one beside torch's (another
-libgomp), and the two pools' spinning threads fight over the cores (measured: a tiny parallel
-scatter took 0.5-8 ms instead of 2 us at 2 threads). Serial kernels add every element's terms in
-one fixed order, so results are bit-identical for any thread count.
+No numba ``parallel=True``: numba's OpenMP pool is a second one beside torch's (another libgomp),
+and the two pools' spinning threads fight over the cores (measured: a tiny parallel scatter took
+0.5-8 ms instead of 2 us at 2 threads). Large scatters at more than one torch thread are instead
+split by output row range over Python threads running the GIL-free kernels: every output row is
+written by one thread, adding its terms in row order, so results are bit-identical for any thread
+count.
 
 Without numba (or for CUDA tensors, other dtypes) the callers use the torch ops instead.
 """
@@ -20,7 +22,10 @@ Without numba (or for CUDA tensors, other dtypes) the callers use the torch ops 
 from __future__ import annotations
 
 import importlib.util
+import os
 from collections.abc import Sequence
+from concurrent.futures import ThreadPoolExecutor
+from typing import Any
 
 import numpy as np
 import torch
@@ -30,6 +35,7 @@ from topmos.jit import lazy_njit
 
 NUMBA_AVAILABLE: bool = importlib.util.find_spec("numba") is not None
 SCATTER_DTYPES = (torch.float32, torch.float64)
+PARALLEL_MIN_FLOATS = 1 << 17  # smaller scatters stay on the calling thread
 
 
 @lazy_njit(cache=True, nogil=True)
@@ -71,35 +77,50 @@ def _merge_join(
 
 
 @lazy_njit(cache=True, nogil=True)
-def _scatter_rows(out: np.ndarray, src: np.ndarray, index: np.ndarray) -> None:
+def _scatter_rows(out: np.ndarray, src: np.ndarray, index: np.ndarray, lo: int, hi: int) -> None:
+    """``out[index[r]] += src[r]`` for the rows whose output is in ``[lo, hi)``."""
     p, c = src.shape
     for r in range(p):
         o = index[r]
-        for j in range(c):
-            out[o, j] += src[r, j]
-
-
-@lazy_njit(cache=True, nogil=True)
-def _scatter_cols(out: np.ndarray, src_t: np.ndarray, index: np.ndarray) -> None:
-    c, p = src_t.shape
-    for r in range(p):
-        o = index[r]
-        for j in range(c):
-            out[o, j] += src_t[j, r]
+        if lo <= o < hi:
+            for j in range(c):
+                out[o, j] += src[r, j]
 
 
 @lazy_njit(cache=True, nogil=True)
 def _scatter_blocks(
-    out: np.ndarray, src: np.ndarray, index: np.ndarray, blocks: np.ndarray
+    out: np.ndarray, src: np.ndarray, index: np.ndarray, blocks: np.ndarray, lo: int, hi: int
 ) -> None:
+    """As :func:`_scatter_rows` with ``src`` stored as transposed blocks (see scatter_add_blocks)."""
     c = out.shape[1]
     for b in range(blocks.shape[0] - 1):
         r0, r1 = blocks[b], blocks[b + 1]
         base, n = r0 * c, r1 - r0
         for r in range(r0, r1):
             o = index[r]
-            for j in range(c):
-                out[o, j] += src[base + j * n + (r - r0)]
+            if lo <= o < hi:
+                for j in range(c):
+                    out[o, j] += src[base + j * n + (r - r0)]
+
+
+_POOL: list[ThreadPoolExecutor] = []
+
+
+def _split_outputs(kernel: Any, n_out: int, work: int, *args: Any) -> None:
+    """Run ``kernel(*args, lo, hi)`` over ``[0, n_out)``; with more than one torch thread and
+    enough work, on disjoint output ranges in parallel (each output row is written by one thread,
+    in the same row order as serially, so the result is bit-identical)."""
+    threads = torch.get_num_threads()
+    if threads <= 1 or work < PARALLEL_MIN_FLOATS:
+        kernel(*args, 0, n_out)
+        return
+    if not _POOL:
+        _POOL.append(ThreadPoolExecutor(max_workers=max(1, (os.cpu_count() or 2) - 1)))
+    bounds = [n_out * k // threads for k in range(threads + 1)]
+    futures = [_POOL[0].submit(kernel, *args, bounds[k], bounds[k + 1]) for k in range(1, threads)]
+    kernel(*args, bounds[0], bounds[1])
+    for f in futures:
+        f.result()
 
 
 def subm_pairs(
@@ -136,7 +157,9 @@ def scatter_add_blocks(out: Tensor, index: Tensor, src: Tensor, blocks: Sequence
     ``blocks[b] : blocks[b + 1]`` of ``y`` are the (C, n_b) block at ``src[blocks[b] * C:]``."""
     if index.shape[0] == 0:
         return
-    _scatter_blocks(out.numpy(), src.numpy(), index.numpy(), np.asarray(blocks, dtype=np.int64))
+    bl = np.asarray(blocks, dtype=np.int64)
+    args = (out.numpy(), src.numpy(), index.numpy(), bl)
+    _split_outputs(_scatter_blocks, out.shape[0], src.numel(), *args)
 
 
 def can_scatter(out: Tensor) -> bool:
@@ -151,17 +174,11 @@ def can_scatter(out: Tensor) -> bool:
 
 
 def scatter_add_rows(out: Tensor, index: Tensor, src: Tensor) -> None:
-    """``out[index[r]] += src[r]`` for every row r; ``index`` must not repeat (see module doc).
+    """``out[index[r]] += src[r]`` for every row r, in row order (``index`` may repeat).
 
-    ``out``: (N, C) contiguous; ``src``: (P, C), contiguous or the transpose of a contiguous
-    (C, P) tensor; ``index``: (P,) int64. Same dtype, CPU.
+    ``out``: (N, C) contiguous; ``src``: (P, C); ``index``: (P,) int64. Same dtype, CPU.
     """
     if src.shape[0] == 0:
         return
-    o, ix = out.numpy(), index.numpy()
-    if src.is_contiguous():
-        _scatter_rows(o, src.numpy(), ix)
-    elif src.t().is_contiguous():
-        _scatter_cols(o, src.t().numpy(), ix)
-    else:
-        _scatter_rows(o, src.contiguous().numpy(), ix)
+    args = (out.numpy(), src.contiguous().numpy(), index.numpy())
+    _split_outputs(_scatter_rows, out.shape[0], src.numel(), *args)
