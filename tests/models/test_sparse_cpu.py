@@ -65,7 +65,7 @@ def test_merge_join_pairs_are_true_neighbours():
 @pytest.mark.parametrize("dtype", [torch.float32, torch.float64])
 @pytest.mark.parametrize("split", [False, True])
 def test_scatter_add_equals_index_add(monkeypatch, dtype, split):
-    """Rows and transposed blocks, repeated output rows, serial and split over threads."""
+    """Repeated output rows, serial and split over threads: the serial row-order sum exactly."""
     if split:  # every call above the threshold: split over the threads by output range
         monkeypatch.setattr(sparse_cpu, "PARALLEL_MIN_FLOATS", 1)
     g = torch.Generator().manual_seed(0)
@@ -79,12 +79,6 @@ def test_scatter_add_equals_index_add(monkeypatch, dtype, split):
     rows = out.clone()
     sparse_cpu.scatter_add_rows(rows, index, src)
     assert torch.equal(rows, ref)
-    # the same rows as transposed blocks of 40 and 50 rows
-    blocks = [0, 40, 90]
-    flat = torch.cat([src[a:b].t().reshape(-1) for a, b in ((0, 40), (40, 90))])
-    blk = out.clone()
-    sparse_cpu.scatter_add_blocks(blk, index, flat, blocks)
-    assert torch.equal(blk, ref)
 
 
 def test_torch_engine_is_bit_identical_across_repeats_at_two_threads():

@@ -87,22 +87,6 @@ def _scatter_rows(out: np.ndarray, src: np.ndarray, index: np.ndarray, lo: int, 
                 out[o, j] += src[r, j]
 
 
-@lazy_njit(cache=True, nogil=True)
-def _scatter_blocks(
-    out: np.ndarray, src: np.ndarray, index: np.ndarray, blocks: np.ndarray, lo: int, hi: int
-) -> None:
-    """As :func:`_scatter_rows` with ``src`` stored as transposed blocks (see scatter_add_blocks)."""
-    c = out.shape[1]
-    for b in range(blocks.shape[0] - 1):
-        r0, r1 = blocks[b], blocks[b + 1]
-        base, n = r0 * c, r1 - r0
-        for r in range(r0, r1):
-            o = index[r]
-            if lo <= o < hi:
-                for j in range(c):
-                    out[o, j] += src[base + j * n + (r - r0)]
-
-
 _POOL: list[ThreadPoolExecutor] = []
 
 
@@ -150,16 +134,6 @@ def subm_pairs(
     outs = np.empty(total, np.int64)
     _merge_join(sk, pm, dk, gr, start, ins, outs, True)
     return counts.tolist(), torch.from_numpy(ins), torch.from_numpy(outs)
-
-
-def scatter_add_blocks(out: Tensor, index: Tensor, src: Tensor, blocks: Sequence[int]) -> None:
-    """``out[index[r]] += y[r]`` where ``y`` is stored as consecutive transposed blocks: rows
-    ``blocks[b] : blocks[b + 1]`` of ``y`` are the (C, n_b) block at ``src[blocks[b] * C:]``."""
-    if index.shape[0] == 0:
-        return
-    bl = np.asarray(blocks, dtype=np.int64)
-    args = (out.numpy(), src.numpy(), index.numpy(), bl)
-    _split_outputs(_scatter_blocks, out.shape[0], src.numel(), *args)
 
 
 def can_scatter(out: Tensor) -> bool:

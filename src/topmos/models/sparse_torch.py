@@ -33,7 +33,6 @@ from topmos.models import sparse_cpu
 
 PAD = 2  # max kernel radius supported by the key linearisation (5-wide kernels)
 MAP_OFFSET_CHUNK = 8  # kernel offsets per searchsorted call when building SubM maps
-NARROW = 8  # GEMMs with at most this many output columns are done as the transposed product
 
 
 @dataclass
@@ -256,32 +255,15 @@ def down_kernel_map(
     return KernelMap(in_idx, out_idx, int(ukeys.numel())), out_indices, out_shape
 
 
+GROUP_FLOATS = 1 << 21  # gather / GEMM-output buffer per group of offsets (8 MB in fp32)
+
+
 def _scatter_add(out: Tensor, index: Tensor, src: Tensor) -> None:
-    """``out[index] += src`` where ``index`` has no repeats (one kernel offset of a map)."""
+    """``out[index] += src`` in row order (repeats allowed)."""
     if sparse_cpu.can_scatter(out) and src.dtype == out.dtype:
         sparse_cpu.scatter_add_rows(out, index, src)
     else:
         out.index_add_(0, index, src)
-
-
-GROUP_FLOATS = 1 << 21  # gather / GEMM-output buffer per group of offsets (8 MB in fp32)
-
-
-def _scatter_add(out: Tensor, index: Tensor, src: Tensor, blocks: list[int] | None) -> None:
-    """``out[index] += src`` (repeats allowed). ``blocks``: ``src`` is the flat concatenation of
-    (C, P_b) blocks with row bounds ``blocks`` (the transposed GEMM outputs)."""
-    if blocks is None:
-        if sparse_cpu.can_scatter(out) and src.dtype == out.dtype:
-            sparse_cpu.scatter_add_rows(out, index, src)
-        else:
-            out.index_add_(0, index, src)
-        return
-    c = out.shape[1]
-    if sparse_cpu.can_scatter(out) and src.dtype == out.dtype:
-        sparse_cpu.scatter_add_blocks(out, index, src, blocks)
-        return
-    for a, b in zip(blocks[:-1], blocks[1:], strict=True):
-        out.index_add_(0, index[a:b], src[a * c : b * c].view(c, b - a).t())
 
 
 def _grouped(
@@ -290,16 +272,14 @@ def _grouped(
     flat: FlatMap,
     mats: list[Tensor],
     c_out: int,
-    narrow: bool,
     out: Tensor | None,
     scatter_rows: Tensor,
     gather_extra: Tensor | None = None,
     extra_rows: Tensor | None = None,
     each: Any = None,
 ) -> None:
-    """For every group of offsets: gather ``x[rows]``, ``y_k = x_k @ mats[k]`` per offset (as the
-    transposed product ``(mats[k]^T x_k^T)^T`` when ``narrow``), ``out[scatter_rows] += y``
-    (skipped when ``out`` is None).
+    """For every group of offsets: gather ``x[rows]``, ``y_k = x_k @ mats[k]`` per offset,
+    ``out[scatter_rows] += y`` (skipped when ``out`` is None).
 
     ``mats[k]``: (C_in, C_out) views. ``each(k, xg_k, extra_k)`` is called per offset with the
     gathered rows and, if ``gather_extra`` is given, ``gather_extra[extra_rows]`` (the weight
@@ -314,7 +294,7 @@ def _grouped(
     st = flat.starts
     cap = max(st[g[-1] + 1] - st[g[0]] for g in groups)
     bx = x.new_empty(cap, c_in)
-    by = x.new_empty(cap * c_out)
+    by = x.new_empty(cap, c_out)
     be = gather_extra.new_empty(cap, gather_extra.shape[1]) if gather_extra is not None else None
     for g in groups:
         r0, r1 = st[g[0]], st[g[-1] + 1]
@@ -329,17 +309,9 @@ def _grouped(
                 each(k, xg[a:b], None if eg is None else eg[a:b])
             if out is None:
                 continue
-            if narrow:  # MKL is slow for (P, <= 8) outputs: (C_out, C_in) x (C_in, P) instead
-                torch.mm(mats[k].t(), xg[a:b].t(), out=by[a * c_out : b * c_out].view(c_out, b - a))
-            else:
-                torch.mm(xg[a:b], mats[k], out=by[a * c_out : b * c_out].view(b - a, c_out))
-        if out is None:
-            continue
-        if narrow:
-            blocks = [st[k] - r0 for k in g] + [n]
-            _scatter_add(out, scatter_rows[r0:r1], by[: n * c_out], blocks)
-        else:
-            _scatter_add(out, scatter_rows[r0:r1], by[: n * c_out].view(n, c_out), None)
+            torch.mm(xg[a:b], mats[k], out=by[a:b])
+        if out is not None:
+            _scatter_add(out, scatter_rows[r0:r1], by[:n])
 
 
 class SparseConvFunction(torch.autograd.Function):
@@ -364,7 +336,7 @@ class SparseConvFunction(torch.autograd.Function):
         else:
             out = x.new_zeros(kmap.n_out, c_out)
         flat = kmap.flat()
-        _grouped(x, flat.in_all, flat, mats, c_out, c_out <= NARROW, out, flat.out_all)
+        _grouped(x, flat.in_all, flat, mats, c_out, out, flat.out_all)
         return out
 
     @staticmethod
@@ -391,7 +363,7 @@ class SparseConvFunction(torch.autograd.Function):
 
         if gx is not None or gw is not None:
             _grouped(
-                grad_out, flat.out_all, flat, mats, c_in, c_in <= NARROW, gx,
+                grad_out, flat.out_all, flat, mats, c_in, gx,
                 flat.in_all, x if gw is not None else None, flat.in_all, each,
             )  # fmt: skip
         return gx, gw, None
