@@ -186,3 +186,13 @@ def test_shared_indice_key_with_different_sites_is_an_error():
     y.maps = x.maps  # same cache, different sites
     with pytest.raises(ValueError, match="one key per level"):
         m(y)
+
+
+def test_auto_engine_is_torch_on_cpu_and_spconv_on_cuda(monkeypatch):
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: False)
+    assert E.resolve_engine("auto") == "torch"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)
+    monkeypatch.setattr(E.spconv_compat, "SPCONV_AVAILABLE", True)
+    assert E.resolve_engine("auto") == "spconv"
+    monkeypatch.setattr(E.spconv_compat, "SPCONV_AVAILABLE", False)
+    assert E.resolve_engine("auto") == "torch"

@@ -13,7 +13,8 @@ Layers (all take and return a sparse tensor with ``.features`` (N, C), ``.indice
 Both engines store the conv weight as spconv's KRSC ``[C_out, k0, k1, k2, k3, C_in]`` under the
 name ``weight``, so one ``state_dict`` loads into either engine.
 
-``engine`` is ``"spconv"``, ``"torch"`` or ``"auto"`` (spconv when importable, else torch).
+``engine`` is ``"spconv"``, ``"torch"`` or ``"auto"`` (spconv on CUDA machines where it is
+installed, the torch engine on CPU-only machines: it is faster there).
 """
 
 from __future__ import annotations
@@ -41,9 +42,11 @@ if spconv_compat.SPCONV_AVAILABLE:
 
 
 def resolve_engine(engine: str) -> Literal["spconv", "torch"]:
-    """``auto`` -> ``spconv`` when importable, else ``torch``; checks that spconv is installed."""
+    """``auto`` -> ``spconv`` on a CUDA machine with spconv installed, else ``torch`` (on CPU the
+    torch engine is the faster one, see docs/engines.md); checks that spconv is installed."""
     if engine == "auto":
-        return "spconv" if spconv_compat.SPCONV_AVAILABLE else "torch"
+        cuda = torch.cuda.is_available()
+        return "spconv" if spconv_compat.SPCONV_AVAILABLE and cuda else "torch"
     if engine == "spconv":
         if not spconv_compat.SPCONV_AVAILABLE:
             raise RuntimeError(

@@ -93,18 +93,21 @@ class FlatMap:
     starts: list[int]
     active: list[int]
 
-    def groups(self, max_rows: int) -> list[list[int]]:
-        """Consecutive active offsets in runs of at most ``max_rows`` pairs (or one offset)."""
-        out: list[list[int]] = []
-        rows = 0
+    def groups(self, max_rows: int) -> list[list[tuple[int, int, int]]]:
+        """Runs of ``(offset, row start, row stop)`` segments of at most ``max_rows`` rows in all:
+        consecutive active offsets, an offset with more rows split into several runs."""
+        out: list[list[tuple[int, int, int]]] = []
+        rows = max_rows
         for k in self.active:
-            n = self.starts[k + 1] - self.starts[k]
-            if out and rows + n <= max_rows:
-                out[-1].append(k)
+            a, b = self.starts[k], self.starts[k + 1]
+            while a < b:
+                if rows >= max_rows:
+                    out.append([])
+                    rows = 0
+                n = min(b - a, max_rows - rows)
+                out[-1].append((k, a, a + n))
                 rows += n
-            else:
-                out.append([k])
-                rows = n
+                a += n
         return out
 
 
@@ -255,7 +258,7 @@ def down_kernel_map(
     return KernelMap(in_idx, out_idx, int(ukeys.numel())), out_indices, out_shape
 
 
-GROUP_FLOATS = 1 << 21  # gather / GEMM-output buffer per group of offsets (8 MB in fp32)
+GROUP_FLOATS = 1 << 18  # rows per group: gather / GEMM-output buffers of 1 MB (fp32) stay in L2
 
 
 def _scatter_add(out: Tensor, index: Tensor, src: Tensor) -> None:
@@ -291,20 +294,19 @@ def _grouped(
     groups = flat.groups(max_rows)
     if not groups:
         return
-    st = flat.starts
-    cap = max(st[g[-1] + 1] - st[g[0]] for g in groups)
+    cap = max(g[-1][2] - g[0][1] for g in groups)
     bx = x.new_empty(cap, c_in)
     by = x.new_empty(cap, c_out)
     be = gather_extra.new_empty(cap, gather_extra.shape[1]) if gather_extra is not None else None
     for g in groups:
-        r0, r1 = st[g[0]], st[g[-1] + 1]
+        r0, r1 = g[0][1], g[-1][2]
         n = r1 - r0
         xg = torch.index_select(x, 0, rows[r0:r1], out=bx[:n])
         eg = None
         if gather_extra is not None and extra_rows is not None and be is not None:
             eg = torch.index_select(gather_extra, 0, extra_rows[r0:r1], out=be[:n])
-        for k in g:
-            a, b = st[k] - r0, st[k + 1] - r0
+        for k, a, b in g:
+            a, b = a - r0, b - r0
             if each is not None:
                 each(k, xg[a:b], None if eg is None else eg[a:b])
             if out is None:
@@ -359,7 +361,7 @@ class SparseConvFunction(torch.autograd.Function):
         if gw is not None:
 
             def each(k: int, g_k: Tensor, x_k: Tensor | None) -> None:
-                torch.mm(g_k.t(), x_k, out=gw[:, k])
+                gw[:, k].addmm_(g_k.t(), x_k)  # an offset may come in several segments
 
         if gx is not None or gw is not None:
             _grouped(
