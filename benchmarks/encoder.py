@@ -184,8 +184,17 @@ def run_shared(engine: str, plan: str, voxels_path: str, iters: int) -> dict:
     }
 
 
-def _me_python(me_venv: str | None) -> str | None:
-    """The ME venv's python (``--me-venv``, else where me_venv.sh puts it), or None."""
+def _me_python(me_venv: str | None, build: bool, bench_dir: str) -> str | None:
+    """The ME venv's python (``--me-venv``, else where me_venv.sh puts it), or None; ``build``
+    runs ``me_venv.sh`` first (about 5 minutes of both cores, once: it reuses a working venv)."""
+    if build:
+        proc = subprocess.run(
+            ["bash", str(Path(bench_dir) / "me_venv.sh")], capture_output=True, text=True
+        )
+        if proc.returncode != 0:
+            print(f"me_venv.sh failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
+        elif proc.stdout.strip():
+            me_venv = proc.stdout.strip().splitlines()[-1]
     cands = [Path(me_venv)] if me_venv else []
     cands.append(Path(os.environ.get("TMPDIR", "/tmp")) / "me-venv")
     for v in cands:
@@ -210,10 +219,10 @@ def me_env(threads: int, pinned: bool = True) -> dict[str, str]:
 
 def compare_me(args: argparse.Namespace) -> None:
     """ME and topmos back to back on the shared voxels; prints each pair's ratio and medians."""
-    me_py = _me_python(args.me_venv)
+    me_py = _me_python(args.me_venv, args.build_me, args.bench_dir)
     me_script = Path(args.bench_dir) / "me_unet_bench.py"
     if me_py is None:
-        print("no MinkowskiEngine venv (build it with shared/bench/me_venv.sh): topmos only")
+        print("no MinkowskiEngine venv (--build-me or shared/bench/me_venv.sh): topmos only")
     engines = args.engines.split(",")
     rows: dict[tuple[int, str, str], list[float]] = {}
     for rep in range(args.repeats):
@@ -281,6 +290,7 @@ def main() -> None:
     ap.add_argument("--voxels", default=str(BENCH_DIR / "street_voxels_107k.npy"))
     ap.add_argument("--bench-dir", default=str(BENCH_DIR), help="folder of me_unet_bench.py")
     ap.add_argument("--me-venv", default=None, help="ME venv (default: $TMPDIR/me-venv)")
+    ap.add_argument("--build-me", action="store_true", help="build the ME venv (me_venv.sh) first")
     ap.add_argument(
         "--threads-list", default="2,1", help="thread counts for --compare-me (e.g. 2,1)"
     )

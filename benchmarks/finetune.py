@@ -29,7 +29,7 @@ def main() -> None:
     ap.add_argument("--preset", default="nuscenes-small")
     ap.add_argument("--keyframes", type=int, default=8)
     ap.add_argument("--plan", default="tiny")
-    ap.add_argument("--engines", default="spconv,torch")
+    ap.add_argument("--engines", default="auto,spconv,torch", help="auto = the default choice")
     ap.add_argument("--threads", default="1,2")
     ap.add_argument("--batch", type=int, default=2)
     ap.add_argument("--iters", type=int, default=3)
@@ -74,8 +74,9 @@ def main() -> None:
                     if i:
                         infer.append(time.perf_counter() - t)
             n_pts = int(batch["points"].shape[0])
+            name = engine if engine != "auto" else f"auto={module.net.encoder.engine}"
             print(
-                f"{args.plan:6s} {engine:6s} threads {threads}: train step (batch {args.batch}, "
+                f"{args.plan:6s} {name:11s} threads {threads}: train step (batch {args.batch}, "
                 f"{n_pts} points) {statistics.median(steps):.2f} s; inference "
                 f"{1.0 / statistics.median(infer):.2f} samples/s",
                 flush=True,
