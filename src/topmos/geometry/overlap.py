@@ -528,10 +528,9 @@ def _moving_chunk(
             # sensors); the labeller applies the exact filters again. Nearly antiparallel pairs
             # always go on: their s is recomputed from the cross products.
             anti = m2 < _ANTIPARALLEL_M2
-            if not (
-                anti or (s >= 0.0 and s <= rmax and u >= 0.0 and u <= rmax and u - rj <= w_cut)
-            ):
-                continue
+            # without branches (about half the pairs fail, unpredictably): always written, kept
+            # by advancing n1
+            keep = anti | ((s >= 0.0) & (s <= rmax) & (u >= 0.0) & (u <= rmax) & (u - rj <= w_cut))
             if anti:
                 m_0 = d_i[ci, 1] * d_j[j, 2] - d_i[ci, 2] * d_j[j, 1]
                 m_1 = d_i[ci, 2] * d_j[j, 0] - d_i[ci, 0] * d_j[j, 2]
@@ -545,7 +544,7 @@ def _moving_chunk(
                     s = np.nan  # parallel centre lines: skipped
                 u = s * c - aj
             out_i[n1], out_j[n1], out_s[n1], out_u[n1], out_r[n1] = ci, j, s, u, rj
-            n1 += 1
+            n1 += keep
     return n1, n2
 
 
