@@ -60,25 +60,43 @@ class KernelMap:
     def num_pairs(self) -> int:
         return int(sum(int(i.numel()) for i in self.in_idx))
 
+    @classmethod
+    def from_flat(
+        cls, in_all: Tensor, out_all: Tensor, sizes: list[int], n_out: int, identity: int = -1
+    ) -> KernelMap:
+        """A map whose per-offset pairs are views of ``in_all`` / ``out_all`` (offset order, the
+        identity offset with 0 rows there and ``arange(n_out)`` as its pairs)."""
+        ins, outs = list(in_all.split(sizes)), list(out_all.split(sizes))
+        if identity >= 0:
+            ar = torch.arange(n_out, device=in_all.device)
+            ins[identity], outs[identity] = ar, ar
+        kmap = cls(ins, outs, n_out, identity)
+        starts = [0]
+        for n in sizes:
+            starts.append(starts[-1] + n)
+        active = [k for k, n in enumerate(sizes) if n > 0 and k != identity]
+        kmap._flat = FlatMap(in_all, out_all, starts, active)
+        return kmap
+
     def flat(self) -> FlatMap:
         """The non-identity pairs concatenated in offset order (built once, cached)."""
         if self._flat is None:
             ks = [k for k in range(len(self.in_idx)) if k != self.identity]
-            sizes = [int(self.in_idx[k].numel()) for k in ks]
-            starts = [0] * len(self.in_idx) + [0]
-            pos = 0
-            for k in range(len(self.in_idx)):
-                starts[k] = pos
-                if k != self.identity:
-                    pos += int(self.in_idx[k].numel())
-            starts[-1] = pos
+            sizes = [
+                int(self.in_idx[k].numel()) if k != self.identity else 0
+                for k in range(len(self.in_idx))
+            ]
+            starts = [0]
+            for n in sizes:
+                starts.append(starts[-1] + n)
             empty = torch.empty(0, dtype=torch.int64, device=self.in_idx[0].device)
-            cat = lambda xs: torch.cat(xs) if xs else empty  # noqa: E731
+            ins = [self.in_idx[k] for k in ks]
+            outs = [self.out_idx[k] for k in ks]
             self._flat = FlatMap(
-                cat([self.in_idx[k] for k in ks]),
-                cat([self.out_idx[k] for k in ks]),
+                torch.cat(ins) if ins else empty,
+                torch.cat(outs) if outs else empty,
                 starts,
-                [k for k, n in zip(ks, sizes, strict=True) if n > 0],
+                [k for k in ks if sizes[k] > 0],
             )
         return self._flat
 
@@ -179,46 +197,32 @@ def subm_kernel_map(
     num_k = offs.shape[0]
     center = num_k // 2
     dkeys = offset_keys(offs[:center], spatial_shape)  # first half; the rest is mirrored
-    in_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
-    out_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
-    ar = torch.arange(n, device=device)
-    in_idx[center], out_idx[center] = ar, ar
     if n > 0 and device.type == "cpu" and sparse_cpu.NUMBA_AVAILABLE:
         # runs of offsets that differ only in the last two coordinates (z, t)
         lead = offs[:center, :-2].tolist()
         groups = [j for j in range(center) if j == 0 or lead[j] != lead[j - 1]] + [center]
         counts, i_all, o_all = sparse_cpu.subm_pairs(skeys, perm, dkeys, groups)
-        _mirror(in_idx, out_idx, 0, i_all.split(counts), o_all.split(counts))
-        return KernelMap(in_idx, out_idx, n, identity=center)
-    # a few offsets per searchsorted call: (chunk, N) temporaries stay small (fewer fresh pages,
-    # better cache use) instead of (K/2, N) int64 blocks of ~50-75 MB at 150k sites
-    chunk = MAP_OFFSET_CHUNK if n > 0 else center
-    for start in range(0, center if n > 0 else 0, chunk):
-        stop = min(center, start + chunk)
-        queries = skeys.unsqueeze(0) + dkeys[start:stop].unsqueeze(1)  # sorted along each row
-        pos = torch.searchsorted(skeys, queries).clamp_(max=n - 1)
-        hit_k, hit_col = torch.nonzero(skeys[pos] == queries, as_tuple=True)  # row-major: by k
-        o_all = perm[hit_col]  # output row (sorted position -> row)
-        i_all = perm[pos[hit_k, hit_col]]  # its neighbour at o + d_k
-        counts = torch.bincount(hit_k, minlength=stop - start).tolist()
-        _mirror(in_idx, out_idx, start, i_all.split(counts), o_all.split(counts))
-    return KernelMap(in_idx, out_idx, n, identity=center)
-
-
-def _mirror(
-    in_idx: list[Tensor],
-    out_idx: list[Tensor],
-    start: int,
-    ins: Sequence[Tensor],
-    outs: Sequence[Tensor],
-) -> None:
-    """Store the pairs of offsets ``start, start + 1, ...`` and their mirrors: offset ``-d_k``
-    (kernel index ``K - 1 - k``) has the pairs ``(o, i)``."""
-    num_k = len(in_idx)
-    for j, (i, o) in enumerate(zip(ins, outs, strict=True)):
-        k = start + j
-        in_idx[k], out_idx[k] = i, o
-        in_idx[num_k - 1 - k], out_idx[num_k - 1 - k] = o, i
+    else:
+        counts, i_parts, o_parts = [], [], []
+        # a few offsets per searchsorted call: (chunk, N) temporaries stay small (fewer fresh
+        # pages, better cache use) instead of (K/2, N) int64 blocks of ~50-75 MB at 150k sites
+        for start in range(0, center if n > 0 else 0, MAP_OFFSET_CHUNK):
+            stop = min(center, start + MAP_OFFSET_CHUNK)
+            queries = skeys.unsqueeze(0) + dkeys[start:stop].unsqueeze(1)  # sorted along rows
+            pos = torch.searchsorted(skeys, queries).clamp_(max=n - 1)
+            hit_k, hit_col = torch.nonzero(skeys[pos] == queries, as_tuple=True)  # by k
+            o_parts.append(perm[hit_col])  # output row (sorted position -> row)
+            i_parts.append(perm[pos[hit_k, hit_col]])  # its neighbour at o + d_k
+            counts += torch.bincount(hit_k, minlength=stop - start).tolist()
+        if n == 0:
+            counts = [0] * center
+        empty = torch.empty(0, dtype=torch.int64, device=device)
+        i_all = torch.cat(i_parts) if i_parts else empty
+        o_all = torch.cat(o_parts) if o_parts else empty
+    # mirror: offset -d_k (kernel index K - 1 - k) has the pairs (o, i) of offset k
+    in_all = torch.cat([i_all, *reversed(o_all.split(counts))])
+    out_all = torch.cat([o_all, *reversed(i_all.split(counts))])
+    return KernelMap.from_flat(in_all, out_all, [*counts, 0, *reversed(counts)], n, center)
 
 
 def down_kernel_map(
@@ -251,11 +255,8 @@ def down_kernel_map(
         num_k *= int(s)
     order = torch.argsort(kidx, stable=True)
     counts = torch.bincount(kidx, minlength=num_k).tolist()
-    in_sorted = order
-    out_sorted = inverse[order]
-    in_idx = list(torch.split(in_sorted, counts))
-    out_idx = list(torch.split(out_sorted, counts))
-    return KernelMap(in_idx, out_idx, int(ukeys.numel())), out_indices, out_shape
+    kmap = KernelMap.from_flat(order, inverse[order], counts, int(ukeys.numel()))
+    return kmap, out_indices, out_shape
 
 
 GROUP_FLOATS = 1 << 18  # rows per group: gather / GEMM-output buffers of 1 MB (fp32) stay in L2
