@@ -109,3 +109,15 @@ def test_export_roundtrip_across_engines(tmp_path):
         torch.testing.assert_close(m(pts.double(), t, b), m2(pts.double(), t, b))
     with pytest.raises(ValueError, match="not a topmos encoder"):
         SparseUNet4D.from_export({"format": "other"})
+
+
+def test_forward_voxels_rows_equals_gathering_all_rows():
+    torch.manual_seed(0)
+    m = SparseUNet4D(EncoderConfig(engine="torch", plan="tiny")).double().eval()
+    pts, t, b = _window(1500)
+    vox = m.voxelize(pts.double(), t, b)
+    rows = torch.tensor([5, 0, 5, vox.num_voxels - 1])
+    with torch.no_grad():
+        full = m.forward_voxels(vox)
+        part = m.forward_voxels(vox, rows)
+    torch.testing.assert_close(part, full[rows], atol=1e-12, rtol=1e-12)

@@ -167,8 +167,9 @@ class SparseUNet4D(nn.Module):
             dtype=self.final.weight.dtype,
         )
 
-    def forward_voxels(self, voxels: Voxels) -> Tensor:
-        """(V, out_dim) features of the voxels (rows as ``voxels.indices``)."""
+    def forward_voxels(self, voxels: Voxels, rows: Tensor | None = None) -> Tensor:
+        """(V, out_dim) features of the voxels (rows as ``voxels.indices``); with ``rows`` (R,)
+        only those voxels' features (R, out_dim): the final Linear then runs on R rows, not V."""
         x = E.make_sparse_tensor(
             voxels.features.to(self.final.weight.dtype),
             voxels.indices,
@@ -184,6 +185,8 @@ class SparseUNet4D(nn.Module):
         for j, (up, block) in enumerate(zip(self.up, self.up_blocks, strict=True)):
             x = up(x)
             x = block(E.sparse_cat(x, skips[LEVELS - 1 - j]))
+        if rows is not None:
+            return self.final(x.features.index_select(0, rows))
         return self.final(x.features)
 
     # -- point level -------------------------------------------------------------------------
@@ -200,9 +203,8 @@ class SparseUNet4D(nn.Module):
         ``point_ids`` index the input points with ``time_index == current`` (input order).
         """
         vox = self.voxelize(points, time_index, batch_index)
-        feats = self.forward_voxels(vox)
         ids = torch.nonzero(time_index == current, as_tuple=False).squeeze(1)
-        return feats.index_select(0, vox.point_to_voxel.index_select(0, ids)), ids
+        return self.forward_voxels(vox, vox.point_to_voxel.index_select(0, ids)), ids
 
     # -- export ------------------------------------------------------------------------------
     def export(self) -> dict[str, Any]:

@@ -73,6 +73,6 @@ class MOSNet(nn.Module):
         self, points: Tensor, time_index: Tensor, batch_index: Tensor, current_index: Tensor
     ) -> Tensor:
         vox = self.encoder.voxelize(points, time_index, batch_index)
-        feats = self.encoder.forward_voxels(vox)  # (V, d)
         rows = vox.point_to_voxel.index_select(0, current_index.long())
-        return self.head(feats.index_select(0, rows))
+        # the final Linear on the current points' voxels only (12 % of a cpu-small step)
+        return self.head(self.encoder.forward_voxels(vox, rows))  # (N, d) -> (N,)
