@@ -204,13 +204,16 @@ def _me_python(me_venv: str | None, build: bool, bench_dir: str) -> str | None:
     return None
 
 
+OMP_ENV: dict[str, str] = {}  # extra OpenMP settings for every process (--omp-passive)
+
+
 def me_env(threads: int, pinned: bool = True) -> dict[str, str]:
     """Environment of an ME run. ME's CPU kernels use their own OpenMP runtime (and OpenBLAS its
     own threads), which ``torch.set_num_threads`` in me_unet_bench.py does not reach: at
     "1 thread" ME ran on both cores (user time twice the wall time). ``pinned`` sets
     OMP_NUM_THREADS / OPENBLAS_NUM_THREADS / MKL_NUM_THREADS to ``threads``, so both engines get
     the same cores; ``pinned=False`` runs ME as the shared script does."""
-    env = dict(os.environ)
+    env = dict(os.environ) | OMP_ENV
     if pinned:
         for var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS"):
             env[var] = str(threads)
@@ -296,6 +299,11 @@ def main() -> None:
     )
     ap.add_argument("--repeats", type=int, default=1, help="--compare-me rounds")
     ap.add_argument(
+        "--omp-passive",
+        action="store_true",
+        help="--compare-me: OMP_WAIT_POLICY=PASSIVE for every process (ME and topmos)",
+    )
+    ap.add_argument(
         "--me-unpinned",
         action="store_true",
         help="run ME without OMP/OPENBLAS_NUM_THREADS (as the shared script; see me_env)",
@@ -310,6 +318,8 @@ def main() -> None:
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     if args.compare_me:
+        if args.omp_passive:
+            OMP_ENV["OMP_WAIT_POLICY"] = "PASSIVE"
         compare_me(args)
         return
     if args.single_shared:
