@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import json
 import math
-import re
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -13,52 +11,12 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-sys.path.insert(0, str(Path(__file__).parent))
-from mos_scene import make_sequence  # noqa: E402
-
-from topmos.config import ConfigError  # noqa: E402
-from topmos.models.encoder import EncoderConfig, SparseUNet4D  # noqa: E402
-from topmos.training.finetune_config import FinetuneConfig  # noqa: E402
-from topmos.training.mos_data import (  # noqa: E402
-    MOSCollate,
-    MOSDataset,
-    current_input_mask,
-    sample_keyframes,
-    select_fewshot,
-)
-from topmos.training.mos_module import (  # noqa: E402
-    InitError,
-    MOSModule,
-    full_scan_prediction,
-    init_encoder,
-    load_mos_checkpoint,
-)
-
-
-@pytest.fixture(autouse=True)
-def _one_thread():
-    # tiny sparse convs: one thread avoids OpenMP spin-waits on a shared 2-core machine
-    old = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(old)
-
-
-def small_config(*extra: str) -> FinetuneConfig:
-    return FinetuneConfig.build(
-        "cpu-small",
-        overrides=[
-            "model.voxel_size=0.2",
-            "data.n_input=3",
-            "data.crop=null",
-            "train.batch_size=2",
-            "train.num_workers=0",
-            "train.progress_bar=false",
-            "train.cpu_threads=1",
-            *extra,
-        ],
-    )
-
+from tests.helpers.mos_scene import make_sequence, small_config
+from topmos.config import ConfigError, build
+from topmos.mos.checkpoint import load_mos_checkpoint
+from topmos.mos.dataset import sample_keyframes
+from topmos.training.fewshot import select_fewshot
+from topmos.training.mos_module import MOSModule
 
 # --- few-shot split ---------------------------------------------------------------------------
 
@@ -71,7 +29,7 @@ def test_fewshot_split_is_seeded_disjoint_and_sized():
     assert a == b
     assert a.train != c.train
     assert len(a.val) == 4 and len(a.pool) == 36
-    assert len(a.train) == 4  # round(0.1 * 36) = 4
+    assert len(a.train) == 4  # round(0.1 * 40) = 4 (of the training split, the default)
     assert not set(a.train) & set(a.val)
     assert set(a.train) <= set(a.pool) and set(a.pool) | set(a.val) == set(names)
     full = select_fewshot(names, 1.0, seed=3, val_fraction=0.1)
@@ -93,24 +51,114 @@ def test_fewshot_split_errors_and_val_split():
     assert s.val == ["v1", "b"] and sorted(s.train) == ["a", "c"]
 
 
+def _kitti_like(seed: int = 0) -> tuple[list[str], dict[str, list[int]]]:
+    """10 sequences of very different lengths (as SemanticKITTI's training split), 5 scans of
+    history each dropped (the full-window keyframes)."""
+    rng = np.random.default_rng(seed)
+    lengths = rng.integers(30, 500, size=10)
+    names = [f"{i:02d}" for i in range(10)]
+    return names, {n: list(range(5, int(length))) for n, length in zip(names, lengths, strict=True)}
+
+
+@pytest.mark.parametrize("fraction_of", ["train", "pool"])
+def test_scan_subsets_hit_the_share_are_nested_seeded_and_leave_validation_whole(fraction_of):
+    names, keys = _kitti_like()
+    splits = {
+        f: select_fewshot(names, f, 3, 0.1, unit="scan", fraction_of=fraction_of, keyframes=keys)
+        for f in (0.1, 0.2, 0.5)
+    }
+    for f, sp in splits.items():
+        ref = names if fraction_of == "train" else sp.pool
+        n_ref = sum(len(keys[n]) for n in ref)
+        got = sum(len(v) for v in sp.scans.values())
+        assert abs(got - f * n_ref) <= 0.5  # within one scan of the requested share
+        assert sp.shares["scans"] == got and sp.shares["scans_of"] == n_ref
+        assert sp.shares["scan_share"] == pytest.approx(got / n_ref)
+        assert len(sp.val) == 1 and not set(sp.val) & set(sp.train)  # validation: whole sequences
+        assert set(sp.scans) == set(sp.train) <= set(sp.pool)
+        for name, ks in sp.scans.items():
+            assert ks == sorted(set(ks)) and set(ks) <= set(keys[name])
+        assert sp.unit == "scan" and sp.fraction_of == fraction_of
+    # nested: a larger fraction keeps every scan of a smaller one (same seed)
+    small, mid, big = (splits[f].scans for f in (0.1, 0.2, 0.5))
+    for a, b in ((small, mid), (mid, big)):
+        assert all(set(a[n]) <= set(b.get(n, [])) for n in a)
+    kw = {"unit": "scan", "fraction_of": fraction_of, "keyframes": keys}
+    again = select_fewshot(names, 0.2, 3, 0.1, **kw)
+    other = select_fewshot(names, 0.2, 4, 0.1, **kw)
+    assert again == splits[0.2] and other.scans != splits[0.2].scans
+
+
+def test_sequence_subsets_report_the_scan_share_they_get():
+    names, keys = _kitti_like()
+    sp = select_fewshot(names, 0.1, 0, 0.1, keyframes=keys)  # unit sequence, of the train split
+    assert sp.unit == "sequence" and sp.scans is None and len(sp.train) == 1  # round(0.1 * 10)
+    n_all = sum(len(v) for v in keys.values())
+    assert sp.shares["scans"] == len(keys[sp.train[0]]) and sp.shares["scans_of"] == n_all
+    assert sp.shares["sequence_share"] == pytest.approx(0.1)
+    text = sp.describe()
+    assert "1 of 10 sequences (10.0 %)" in text and f"of {n_all} scans" in text
+    # the reference changes the count: 25 % of the 10 training sequences is 3 (2.5 rounds up),
+    # 25 % of the 9 pool sequences 2
+    assert len(select_fewshot(names, 0.25, 0, 0.1, fraction_of="train").train) == 3
+    assert len(select_fewshot(names, 0.25, 0, 0.1, fraction_of="pool").train) == 2
+    with pytest.raises(ValueError, match="needs the keyframes"):
+        select_fewshot(names, 0.1, 0, unit="scan")
+
+
 # --- config, loss, schedule --------------------------------------------------------------------
 
 
 def test_config_profiles_and_errors():
-    paper = FinetuneConfig.build("paper")
+    paper = build("finetune", "paper")
     assert paper.optim.lr == 1e-4 and paper.optim.lr_decay == 0.99
     assert paper.optim.lr_decay_unit == "epoch"
     assert paper.train.batch_size == 4 and paper.train.epochs == 400
-    assert paper.model.plan == "paper" and paper.data.n_input == 6
-    assert FinetuneConfig.build("cpu-small").model.plan == "tiny"
+    assert paper.model.plan == "paper" and paper.data.window.n_input == 6
+    assert build("finetune", "cpu-small").model.plan == "tiny"
     with pytest.raises(ConfigError, match="n_past"):
-        FinetuneConfig.build("paper", overrides=["data.n_past=6"])
+        build("finetune", "paper", overrides=["data.window.n_past=6"])
     with pytest.raises(ConfigError):
-        FinetuneConfig.build("paper", overrides=["optim.lr_decay_unit=iteration"])
+        build("finetune", "paper", overrides=["optim.lr_decay_unit=iteration"])
     with pytest.raises(ConfigError):
-        FinetuneConfig.build("paper", overrides=["optim.typo=1"])
+        build("finetune", "paper", overrides=["optim.typo=1"])
     with pytest.raises(ConfigError, match="profile"):
-        FinetuneConfig.build("gpu-huge")
+        build("finetune", "gpu-huge")
+    # the protocol defaults: full windows, fractions of the training split's sequences, no ego box
+    w, fs = paper.data.window, paper.fewshot
+    assert (
+        w.full_window and w.ego_box is None and (fs.unit, fs.fraction_of) == ("sequence", "train")
+    )
+    # the options of the TOP authors' code all default to topmos' (= 4DMOS's) choice
+    assert paper.head.on == "features" and paper.optim.weight_decay == 0.0
+    assert (paper.model.stem_time_kernel, paper.model.updown_time_kernel) == (1, 1)
+    assert paper.augment.perturb_sigma == 0.0 and paper.augment.shift == 0.0
+
+
+def test_kitti_profile_is_the_papers_transfer_setting():
+    """Sec. 5.3 / appendix D: SemanticKITTI at 2 Hz (every 5th 10 Hz scan), batch 2, 300 epochs,
+    Adam 1e-4 x 0.99, random subsets of the training set's scans."""
+    kitti, paper = build("finetune", "kitti"), build("finetune", "paper")
+    assert kitti.profile == "kitti"
+    w = kitti.data.window
+    assert (w.stride, w.n_input, w.full_window, w.n_past, w.n_future) == (5, 6, True, 0, 0)
+    assert (kitti.train.epochs, kitti.train.batch_size) == (300, 2)
+    assert (kitti.optim.lr, kitti.optim.lr_decay) == (1e-4, 0.99)
+    assert (kitti.fewshot.unit, kitti.fewshot.fraction_of) == ("scan", "train")
+    # everything else is the paper profile's
+    same = {"data", "fewshot", "train", "profile"}
+    assert {k: v for k, v in kitti if k not in same} == {k: v for k, v in paper if k not in same}
+
+
+def test_weight_decay_reaches_adam_and_only_adam():
+    plain = MOSModule(small_config()).configure_optimizers()["optimizer"]
+    decayed = MOSModule(small_config("optim.weight_decay=1e-4")).configure_optimizers()["optimizer"]
+    assert plain.param_groups[0]["weight_decay"] == 0.0
+    assert decayed.param_groups[0]["weight_decay"] == 1e-4
+    assert isinstance(decayed, torch.optim.Adam)  # L2 in Adam, as torch's Adam (not AdamW)
+    assert {
+        k: v for k, v in plain.param_groups[0].items() if k not in ("params", "weight_decay")
+    } == {k: v for k, v in decayed.param_groups[0].items() if k not in ("params", "weight_decay")}
 
 
 @pytest.mark.parametrize("unit", ["epoch", "step"])
@@ -152,104 +200,19 @@ def test_bce_ignores_unknown_labels():
     assert none.item() == 0.0 and torch.all(logits.grad == 0)
 
 
-# --- data ---------------------------------------------------------------------------------------
-
-
-def test_dataset_items_labels_and_full_scan_mask():
-    cfg = small_config("data.crop=[[-10,10],[-10,10],[-3,3]]", "data.min_range=1.0")
-    seq = make_sequence(4, seed=5)
-    ds = MOSDataset([seq], cfg.data, evaluation=True)
-    item = ds[(2, 0)]
-    scan = seq[2]
-    mask = current_input_mask(scan, cfg.data)
-    n = item["n_current"]
-    assert n == mask.sum() and 0 < n < len(scan)
-    np.testing.assert_array_equal(item["targets"], scan.mos[mask])
-    np.testing.assert_allclose(item["points"][:n], scan.points[mask])
-    assert set(np.unique(item["time"]).tolist()) == {0, -1, -2}
-    assert np.array_equal(item["eval"]["mask"], mask)
-    batch = MOSCollate()([ds[0], item])
-    assert batch["targets"].shape == batch["current_index"].shape
-    assert len(batch["eval"]) == 2
-    # predictions of the masked points land on the right rows of the full scan
-    moving = np.arange(n) % 2 == 0
-    pred, state = full_scan_prediction(moving, mask, len(scan))
-    assert np.array_equal(pred[mask], moving) and not pred[~mask].any()
-    assert np.all(state[~mask] == -1) and np.array_equal(state[mask], moving.astype(np.int8))
-    with pytest.raises(ValueError, match="predictions"):
-        full_scan_prediction(moving[:-1], mask, len(scan))
-
-
-def test_training_refuses_unlabelled_scans():
-    seq = make_sequence(2, seed=0)
-    for s in seq.scans:
-        s.mos = None
-    with pytest.raises(ValueError, match="no MOS labels"):
-        MOSDataset([seq], small_config().data)[0]
-
-
-# --- encoder initialisation ------------------------------------------------------------------
-
-
-def test_init_from_export_and_pretraining_checkpoint(tmp_path):
-    cfg = small_config()
-    src = SparseUNet4D(cfg.model)
-    with torch.no_grad():
-        for p in src.parameters():
-            p.add_(torch.randn_like(p))
-    export = tmp_path / "encoder.pt"
-    torch.save(src.export(), export)
-    m = MOSModule(cfg)
-    head_before = {k: v.clone() for k, v in m.net.head.state_dict().items()}
-    assert init_encoder(m.net.encoder, export) == "encoder export"
-    for k, v in src.state_dict().items():
-        assert torch.equal(m.net.encoder.state_dict()[k], v)
-    for k, v in m.net.head.state_dict().items():
-        assert torch.equal(head_before[k], v)  # the head is not touched
-    # a pre-training Lightning checkpoint: only encoder.* is taken, the decoder dropped
-    ckpt = tmp_path / "pretrain.ckpt"
-    sd = {f"encoder.{k}": v for k, v in src.state_dict().items()}
-    sd["task.decoder.mlp.net.0.weight"] = torch.zeros(3, 3)
-    torch.save({"state_dict": sd, "hyper_parameters": {"config": {"model": {}}}}, ckpt)
-    m2 = MOSModule(cfg)
-    assert init_encoder(m2.net.encoder, ckpt) == "pre-training checkpoint"
-    assert torch.equal(m2.net.encoder.final.weight, src.final.weight)
-
-
-def test_init_mismatch_lists_keys(tmp_path):
-    cfg = small_config()
-    other = SparseUNet4D(EncoderConfig(plan="4dmos", engine=cfg.model.engine))
-    exp = other.export()
-    del exp["state_dict"]["final.bias"]
-    exp["state_dict"]["extra.weight"] = torch.zeros(1)
-    path = tmp_path / "enc.pt"
-    torch.save(exp, path)
-    m = MOSModule(cfg)
-    with pytest.raises(InitError) as err:
-        init_encoder(m.net.encoder, path)
-    msg = str(err.value)
-    assert str(path) in msg
-    assert "missing keys 1 ['final.bias']" in msg
-    assert "unexpected keys" in msg and "'extra.weight'" in msg
-    assert re.search(r"shape mismatches [1-9]\d* \[", msg)
-    assert "model.plan='4dmos'" in msg
-    bad = tmp_path / "nothing.ckpt"
-    torch.save({"state_dict": {"task.w": torch.zeros(1)}}, bad)
-    with pytest.raises(InitError, match="no encoder weights"):
-        init_encoder(m.net.encoder, bad)
-    with pytest.raises(InitError, match="no such"):
-        init_encoder(m.net.encoder, tmp_path / "missing.pt")
-
-
 # --- the acceptance test: fine-tuning overfits a tiny synthetic set ----------------------------
 
 
 def test_finetune_overfits_tiny_set_and_selects_checkpoints(tmp_path):
-    from topmos.evaluation.evaluate import evaluate_model
+    from topmos.mos.evaluate import evaluate_model
     from topmos.training.finetune import fit_mos
 
     cfg = small_config(
-        "train.epochs=10", "optim.lr=0.003", "augment.enabled=false", "fewshot.val_max_scans=3"
+        "train.epochs=10",
+        "optim.lr=0.003",
+        "augment.enabled=false",
+        "fewshot.val_max_scans=3",
+        "data.window.full_window=false",  # every scan of the short sequences
     )
     train = [make_sequence(5, seed=1, name="a"), make_sequence(5, seed=2, name="b")]
     val = [make_sequence(4, seed=3, name="v")]
@@ -268,7 +231,7 @@ def test_finetune_overfits_tiny_set_and_selects_checkpoints(tmp_path):
         # the stored checkpoint reproduces its validation number
         net, loaded = load_mos_checkpoint(path)
         assert loaded.model.plan == "tiny"
-        keys = sample_keyframes(val, 3, cfg.train.seed, salt=1)  # what fit_mos validated
+        keys = sample_keyframes(val, 3, cfg.train.seed, 1, cfg.data.window)  # what fit_mos used
         report, _, n = evaluate_model(net, val, loaded.data, keyframes=keys, progress=False)
         assert n == 3
         assert getattr(report, metric) == pytest.approx(info["value"], abs=1e-9)
@@ -279,6 +242,34 @@ def test_finetune_overfits_tiny_set_and_selects_checkpoints(tmp_path):
     assert (tmp_path / "run" / "ckpt" / "last.ckpt").is_file()
     with pytest.raises(FileExistsError, match="--resume"):
         fit_mos(cfg, train, val, tmp_path / "run")
+
+
+def test_fit_uses_full_windows_and_the_drawn_scans_and_counts_the_rest(tmp_path):
+    from topmos.training.fewshot import FewShotSplit
+    from topmos.training.finetune import fit_mos
+
+    cfg = small_config("train.epochs=1", "train.max_steps=1", "augment.enabled=false")
+    assert cfg.data.window.full_window and cfg.data.window.n_input == 3  # the default: on
+    train = [make_sequence(6, seed=1, name="a"), make_sequence(5, seed=2, name="b")]
+    val = [make_sequence(5, seed=3, name="v")]
+    split = FewShotSplit(["a", "b"], ["v"], ["a", "b"], 0.5, 0, unit="scan", scans={"a": [2, 4]})
+    fit_mos(cfg, train, val, tmp_path / "run", split=split)
+    fs = json.loads((tmp_path / "run" / "fewshot.json").read_text())
+    # training: the drawn scans only; validation: the 3 of 5 scans with 2 scans of history
+    assert fs["train_scans"] == 2 and fs["val_scans"] == 3
+    assert (
+        fs["excluded_scans"] == {"train": 4, "val": 2} and "fewer than 3" in fs["excluded_reason"]
+    )
+    assert fs["scans"] == {"a": [2, 4]} and fs["unit"] == "scan"
+    # full_window off: every scan
+    off = cfg.model_copy(
+        update={"data": cfg.data.model_copy(update={"window": cfg.data.window.model_copy(
+            update={"full_window": False})})}
+    )  # fmt: skip
+    fit_mos(off, train, val, tmp_path / "off")
+    fs = json.loads((tmp_path / "off" / "fewshot.json").read_text())
+    assert fs["train_scans"] == 11 and fs["val_scans"] == 5
+    assert fs["excluded_scans"] == {"train": 0, "val": 0}
 
 
 class _FakeTrainer:

@@ -11,24 +11,24 @@ Two formats, both one file per scan:
   ``<root>/<sequence>/<NNNNNN>.npy`` (or any path the caller chooses).
 
 In memory a prediction is an (N,) int8 "state" array (1 / 0 / -1) or an (N,) bool moving mask
-(every point predicted). All files are written atomically (temp file + ``os.replace``).
+(every point predicted). All files are written atomically (:func:`topmos.io.atomic_write`).
 """
 
 from __future__ import annotations
 
-import os
-import tempfile
 from collections.abc import Iterable
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 
-from topmos.evaluation.metrics import (
+from topmos.evaluation.kitti_api import (
     KITTI_MOS_INV,
     KittiMOSEvaluator,
     KittiMOSResult,
     kitti_mos_classes,
 )
+from topmos.io import atomic_write
 
 KITTI_PRED_UNLABELED, KITTI_PRED_STATIC, KITTI_PRED_MOVING = KITTI_MOS_INV  # 0, 9, 251
 #: state value of a point that received no prediction
@@ -54,19 +54,6 @@ def moving_mask(state: np.ndarray) -> np.ndarray:
     return np.asarray(state) == 1
 
 
-def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 # --- SemanticKITTI .label ----------------------------------------------------------------------
 
 
@@ -84,7 +71,7 @@ def write_kitti_prediction(path: str | Path, pred: np.ndarray) -> Path:
     path = Path(path)
     if path.suffix != ".label":
         raise ValueError(f"{path}: a SemanticKITTI prediction file must end in .label")
-    _atomic_write_bytes(path, encode_kitti_prediction(pred).astype("<u4").tobytes())
+    atomic_write(path, encode_kitti_prediction(pred).astype("<u4").tobytes())
     return path
 
 
@@ -130,12 +117,8 @@ def write_npy_prediction(path: str | Path, pred: np.ndarray) -> Path:
     path = Path(path)
     if path.suffix != ".npy":
         raise ValueError(f"{path}: a NumPy prediction file must end in .npy")
-    import io
-
-    buf = io.BytesIO()
-    np.save(buf, as_state(pred, str(path)), allow_pickle=False)
-    _atomic_write_bytes(path, buf.getvalue())
-    return path
+    state = as_state(pred, str(path))  # checked before anything is written
+    return atomic_write(path, lambda f: np.save(f, state, allow_pickle=False))
 
 
 def read_npy_prediction(path: str | Path, num_points: int | None = None) -> np.ndarray:
@@ -161,24 +144,23 @@ def npy_prediction_path(root: str | Path, sequence: str | int, index: int) -> Pa
 # --- either format ---------------------------------------------------------------------------
 
 
+def _by_suffix(path: str | Path) -> str:
+    suffix = Path(path).suffix
+    if suffix not in (".label", ".npy"):
+        raise ValueError(f"{path}: unknown prediction format (use .label or .npy)")
+    return suffix
+
+
 def write_prediction(path: str | Path, pred: np.ndarray) -> Path:
     """Write by suffix: ``.label`` (SemanticKITTI) or ``.npy``."""
-    suffix = Path(path).suffix
-    if suffix == ".label":
-        return write_kitti_prediction(path, pred)
-    if suffix == ".npy":
-        return write_npy_prediction(path, pred)
-    raise ValueError(f"{path}: unknown prediction format (use .label or .npy)")
+    write = {".label": write_kitti_prediction, ".npy": write_npy_prediction}[_by_suffix(path)]
+    return write(path, pred)
 
 
 def read_prediction(path: str | Path, num_points: int | None = None) -> np.ndarray:
     """(N,) int8 state (1 / 0 / -1) read by suffix: ``.label`` or ``.npy``."""
-    suffix = Path(path).suffix
-    if suffix == ".label":
-        return read_kitti_prediction(path, num_points)
-    if suffix == ".npy":
-        return read_npy_prediction(path, num_points)
-    raise ValueError(f"{path}: unknown prediction format (use .label or .npy)")
+    read = {".label": read_kitti_prediction, ".npy": read_npy_prediction}[_by_suffix(path)]
+    return read(path, num_points)
 
 
 class PredictionWriter:
@@ -217,23 +199,83 @@ def evaluate_kitti_predictions(
     """
     ev = KittiMOSEvaluator()
     for seq in sequences:
-        d = _seq_dir(seq)
-        lab_dir = Path(dataset_root) / "sequences" / d / "labels"
-        pred_dir = Path(predictions_root) / "sequences" / d / "predictions"
-        labels = sorted(lab_dir.rglob("*.label"))
-        preds = sorted(pred_dir.rglob("*.label"))
-        if not labels:
-            raise FileNotFoundError(f"{lab_dir}: no .label files")
-        lab_names = [p.relative_to(lab_dir) for p in labels]
-        pred_names = [p.relative_to(pred_dir) for p in preds]
-        if lab_names != pred_names:
-            missing = sorted(set(lab_names) - set(pred_names))
-            extra = sorted(set(pred_names) - set(lab_names))
-            raise ValueError(
-                f"{pred_dir}: predictions do not match {lab_dir}: "
-                f"missing {[str(m) for m in missing[:5]]} ({len(missing)}), "
-                f"extra {[str(e) for e in extra[:5]]} ({len(extra)})"
-            )
-        for lp, pp in zip(labels, preds, strict=True):
+        for lp, pp in kitti_label_pairs(dataset_root, predictions_root, seq):
             ev.add(read_kitti_label_words(lp), read_kitti_label_words(pp), limit, where=str(pp))
     return ev.result()
+
+
+def kitti_label_pairs(
+    dataset_root: str | Path, predictions_root: str | Path, sequence: str | int
+) -> list[tuple[Path, Path]]:
+    """(label file, prediction file) pairs of one sequence in the semantic-kitti-api layout.
+
+    Sorted by name like the api's evaluators; a missing or extra prediction file is an error
+    (the api would silently pair the wrong scans).
+    """
+    d = _seq_dir(sequence)
+    lab_dir = Path(dataset_root) / "sequences" / d / "labels"
+    pred_dir = Path(predictions_root) / "sequences" / d / "predictions"
+    labels = sorted(lab_dir.rglob("*.label"))
+    preds = sorted(pred_dir.rglob("*.label"))
+    if not labels:
+        raise FileNotFoundError(f"{lab_dir}: no .label files")
+    lab_names = [p.relative_to(lab_dir) for p in labels]
+    pred_names = [p.relative_to(pred_dir) for p in preds]
+    if lab_names != pred_names:
+        missing = sorted(set(lab_names) - set(pred_names))
+        extra = sorted(set(pred_names) - set(lab_names))
+        raise ValueError(
+            f"{pred_dir}: predictions do not match {lab_dir}: "
+            f"missing {[str(m) for m in missing[:5]]} ({len(missing)}), "
+            f"extra {[str(e) for e in extra[:5]]} ({len(extra)})"
+        )
+    return list(zip(labels, preds, strict=True))
+
+
+# --- comparing two predictions -----------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class Agreement:
+    """How far two predictions of the same scans agree (e.g. with estimated vs true poses).
+
+    points: points predicted in both; agree: of them, same state; moving_a / moving_b /
+    moving_both: predicted moving by a, by b, by both.
+    """
+
+    points: int
+    agree: int
+    moving_a: int
+    moving_b: int
+    moving_both: int
+
+    @property
+    def share(self) -> float:
+        """Share of the points predicted in both that get the same state (NaN if none)."""
+        return self.agree / self.points if self.points else float("nan")
+
+    @property
+    def moving_iou(self) -> float:
+        """IoU of the two moving sets (NaN if neither predicts a moving point)."""
+        union = self.moving_a + self.moving_b - self.moving_both
+        return self.moving_both / union if union else float("nan")
+
+
+def prediction_agreement(a: Iterable[np.ndarray], b: Iterable[np.ndarray]) -> Agreement:
+    """Agreement of two lists of per-scan states (1 / 0 / -1 or bool), scan by scan.
+
+    Points not predicted (-1) by either side are left out. Raises ValueError on a length mismatch.
+    """
+    n = agree = ma = mb = both = 0
+    for k, (x, y) in enumerate(zip(a, b, strict=True)):
+        sx, sy = as_state(x, f"a[{k}]"), as_state(y, f"b[{k}]")
+        if sx.shape != sy.shape:
+            raise ValueError(f"scan {k}: {len(sx)} vs {len(sy)} points")
+        m = (sx >= 0) & (sy >= 0)
+        sx, sy = sx[m], sy[m]
+        n += int(m.sum())
+        agree += int((sx == sy).sum())
+        ma += int((sx == 1).sum())
+        mb += int((sy == 1).sum())
+        both += int(((sx == 1) & (sy == 1)).sum())
+    return Agreement(n, agree, ma, mb, both)

@@ -11,7 +11,9 @@ Layer plan, with ``stem`` = stem width and ``p0..p7`` the channel plan:
   (p5 -> p6) ++ p0 -> p6, (p6 -> p7) ++ stem -> p7                                      (stride 8..1)
 * final ``nn.Linear(p7, out_dim)`` (the 1x1 conv to d = 128 features), with bias.
 
-Convs have no bias (as MinkowskiEngine's default in 4DMOS); BN follows every conv.
+Convs have no bias (as MinkowskiEngine's default in 4DMOS); BN follows every conv. The TOP authors'
+kernels are options: ``stem_time_kernel: 5`` (a 5^4 stem) and ``updown_time_kernel: 2`` (2^4
+down / up convs, still stride (2, 2, 2, 1)).
 
 ``state_dict`` conventions: the encoder's own ``state_dict()`` holds only encoder weights; the keys
 and shapes are identical for both engines (conv weights are KRSC ``[C_out, k0..k3, C_in]``), so a
@@ -22,61 +24,18 @@ the encoder from it.
 
 from __future__ import annotations
 
-from typing import Any, Literal
+from typing import Any
 
 import torch
-from pydantic import field_validator
 from torch import Tensor, nn
 
-from topmos.config import Config
+from topmos.config.model import EncoderConfig
 from topmos.models import engine as E
 from topmos.models.voxelize import Voxels, voxelize
 
-# (stem width, (p0..p7)); "paper" is the TOP authors' plan, "4dmos" the 4DMOS narrow net.
-CHANNEL_PLANS: dict[str, tuple[int, tuple[int, ...]]] = {
-    "paper": (8, (8, 32, 128, 256, 256, 128, 32, 8)),
-    "4dmos": (8, (8, 16, 32, 64, 64, 32, 16, 8)),
-    "tiny": (4, (4, 8, 8, 16, 16, 8, 8, 4)),
-}
 LEVELS = 4
 EXPORT_FORMAT = "topmos.encoder"
 EXPORT_VERSION = 1
-
-
-class EncoderConfig(Config):
-    """Encoder settings. ``stem_channels`` / ``planes`` override the named ``plan`` when given."""
-
-    engine: Literal["spconv", "torch", "auto"] = "auto"
-    voxel_size: float = 0.1
-    plan: Literal["paper", "4dmos", "tiny"] = "paper"
-    stem_channels: int | None = None
-    planes: list[int] | None = None
-    in_channels: int = 1
-    out_dim: int = 128
-    bn_momentum: float = 0.1
-
-    @field_validator("planes")
-    @classmethod
-    def _eight_planes(cls, v: list[int] | None) -> list[int] | None:
-        if v is not None and (len(v) != 8 or any(c < 1 for c in v)):
-            raise ValueError(f"planes must be 8 positive widths, got {v}")
-        return v
-
-    @field_validator("voxel_size")
-    @classmethod
-    def _positive(cls, v: float) -> float:
-        if v <= 0:
-            raise ValueError(f"voxel_size must be > 0, got {v}")
-        return v
-
-    def channels(self) -> tuple[int, tuple[int, ...]]:
-        """(stem width, 8 plane widths) after applying overrides to the named plan."""
-        stem, planes = CHANNEL_PLANS[self.plan]
-        if self.stem_channels is not None:
-            stem = self.stem_channels
-        if self.planes is not None:
-            planes = tuple(self.planes)
-        return stem, planes
 
 
 class BasicBlock(nn.Module):
@@ -118,7 +77,13 @@ class SparseUNet4D(nn.Module):
         eng, mom = self.engine, cfg.bn_momentum
         stem, p = cfg.channels()
         self.stem = nn.Sequential(
-            E.SubMConv4d(cfg.in_channels, stem, (5, 5, 5, 1), indice_key="stem", engine=eng),
+            E.SubMConv4d(
+                cfg.in_channels,
+                stem,
+                (5, 5, 5, cfg.stem_time_kernel),
+                indice_key="stem",
+                engine=eng,
+            ),
             E.SparseBatchNorm(stem, momentum=mom),
             E.SparseReLU(),
         )
@@ -130,7 +95,13 @@ class SparseUNet4D(nn.Module):
             c = down_in[lvl]
             self.down.append(
                 nn.Sequential(
-                    E.DownConv4d(c, c, indice_key=f"down{lvl + 1}", engine=eng),
+                    E.DownConv4d(
+                        c,
+                        c,
+                        indice_key=f"down{lvl + 1}",
+                        engine=eng,
+                        time_kernel=cfg.updown_time_kernel,
+                    ),
                     E.SparseBatchNorm(c, momentum=mom),
                     E.SparseReLU(),
                 )
@@ -145,7 +116,13 @@ class SparseUNet4D(nn.Module):
             lvl = LEVELS - j  # transposed conv of down level `lvl`, back to level lvl - 1
             self.up.append(
                 nn.Sequential(
-                    E.UpConv4d(up_in[j], up_out[j], indice_key=f"down{lvl}", engine=eng),
+                    E.UpConv4d(
+                        up_in[j],
+                        up_out[j],
+                        indice_key=f"down{lvl}",
+                        engine=eng,
+                        time_kernel=cfg.updown_time_kernel,
+                    ),
                     E.SparseBatchNorm(up_out[j], momentum=mom),
                     E.SparseReLU(),
                 )
@@ -167,9 +144,12 @@ class SparseUNet4D(nn.Module):
             dtype=self.final.weight.dtype,
         )
 
-    def forward_voxels(self, voxels: Voxels, rows: Tensor | None = None) -> Tensor:
+    def forward_voxels(
+        self, voxels: Voxels, rows: Tensor | None = None, final: bool = True
+    ) -> Tensor:
         """(V, out_dim) features of the voxels (rows as ``voxels.indices``); with ``rows`` (R,)
-        only those voxels' features (R, out_dim): the final Linear then runs on R rows, not V."""
+        only those voxels' features (R, out_dim): the final Linear then runs on R rows, not V.
+        ``final=False``: the last block's (V or R, p7) features, before the final 1x1 layer."""
         x = E.make_sparse_tensor(
             voxels.features.to(self.final.weight.dtype),
             voxels.indices,
@@ -185,15 +165,29 @@ class SparseUNet4D(nn.Module):
         for j, (up, block) in enumerate(zip(self.up, self.up_blocks, strict=True)):
             x = up(x)
             x = block(E.sparse_cat(x, skips[LEVELS - 1 - j]))
-        if rows is not None:
-            return self.final(x.features.index_select(0, rows))
-        return self.final(x.features)
+        feats = x.features if rows is None else x.features.index_select(0, rows)
+        return self.final(feats) if final else feats
 
     # -- point level -------------------------------------------------------------------------
     def forward(self, points: Tensor, time_index: Tensor, batch_index: Tensor) -> Tensor:
         """(M, out_dim) features of every input point (points of one voxel share features)."""
         vox = self.voxelize(points, time_index, batch_index)
         return self.forward_voxels(vox).index_select(0, vox.point_to_voxel)
+
+    def forward_rows(
+        self,
+        points: Tensor,
+        time_index: Tensor,
+        batch_index: Tensor,
+        rows: Tensor,
+        final: bool = True,
+    ) -> Tensor:
+        """(len(rows), out_dim) features of the input points ``rows`` (e.g. the current scans'
+        points of a batch, what the point-wise heads classify), in the order given;
+        ``final=False``: the last block's (len(rows), p7) features (see :meth:`forward_voxels`)."""
+        vox = self.voxelize(points, time_index, batch_index)
+        # the final Linear on the requested points' voxels only (12 % of a cpu-small MOS step)
+        return self.forward_voxels(vox, vox.point_to_voxel.index_select(0, rows.long()), final)
 
     def forward_current(
         self, points: Tensor, time_index: Tensor, batch_index: Tensor, current: int = 0

@@ -10,29 +10,11 @@ current scans only (the points that carry MOS labels).
 
 from __future__ import annotations
 
-from typing import Literal
-
-from pydantic import field_validator
 from torch import Tensor, nn
 
-from topmos.config import Config
-from topmos.models.encoder import EncoderConfig, SparseUNet4D
+from topmos.config.model import EncoderConfig, MOSHeadConfig
+from topmos.models.encoder import SparseUNet4D
 from topmos.models.heads import MLP
-
-
-class MOSHeadConfig(Config):
-    """Widths between the encoder's ``out_dim`` features and the single logit."""
-
-    hidden: list[int] = [64]
-    norm: Literal["layer", "batch"] | None = None
-    dropout: float = 0.0
-
-    @field_validator("hidden")
-    @classmethod
-    def _positive(cls, v: list[int]) -> list[int]:
-        if any(c < 1 for c in v):
-            raise ValueError(f"hidden widths must be >= 1, got {v}")
-        return v
 
 
 class MOSHead(nn.Module):
@@ -67,12 +49,20 @@ class MOSNet(nn.Module):
     ) -> None:
         super().__init__()
         self.encoder = encoder if isinstance(encoder, SparseUNet4D) else SparseUNet4D(encoder)
-        self.head = MOSHead(self.encoder.config.out_dim, head)
+        head = head or MOSHeadConfig()
+        self.on_final = head.on == "features"
+        in_dim = self.encoder.config.out_dim
+        if not self.on_final:
+            # the TOP authors' head: a fresh layer on the last block, the pre-trained 1x1 final
+            # layer bypassed (frozen, so DDP and the optimiser leave it alone)
+            in_dim = self.encoder.config.channels()[1][7]
+            self.encoder.final.requires_grad_(False)
+        self.head = MOSHead(in_dim, head)
 
     def forward(
         self, points: Tensor, time_index: Tensor, batch_index: Tensor, current_index: Tensor
     ) -> Tensor:
-        vox = self.encoder.voxelize(points, time_index, batch_index)
-        rows = vox.point_to_voxel.index_select(0, current_index.long())
-        # the final Linear on the current points' voxels only (12 % of a cpu-small step)
-        return self.head(self.encoder.forward_voxels(vox, rows))  # (N, d) -> (N,)
+        feats = self.encoder.forward_rows(
+            points, time_index, batch_index, current_index, final=self.on_final
+        )  # (N, d) or (N, p7)
+        return self.head(feats)
