@@ -144,9 +144,12 @@ class SparseUNet4D(nn.Module):
             dtype=self.final.weight.dtype,
         )
 
-    def forward_voxels(self, voxels: Voxels, final: bool = True) -> Tensor:
-        """(V, out_dim) features of the voxels (rows as ``voxels.indices``); ``final=False``: the
-        last block's (V, p7) features, before the final 1x1 layer."""
+    def forward_voxels(
+        self, voxels: Voxels, rows: Tensor | None = None, final: bool = True
+    ) -> Tensor:
+        """(V, out_dim) features of the voxels (rows as ``voxels.indices``); with ``rows`` (R,)
+        only those voxels' features (R, out_dim): the final Linear then runs on R rows, not V.
+        ``final=False``: the last block's (V or R, p7) features, before the final 1x1 layer."""
         x = E.make_sparse_tensor(
             voxels.features.to(self.final.weight.dtype),
             voxels.indices,
@@ -162,7 +165,8 @@ class SparseUNet4D(nn.Module):
         for j, (up, block) in enumerate(zip(self.up, self.up_blocks, strict=True)):
             x = up(x)
             x = block(E.sparse_cat(x, skips[LEVELS - 1 - j]))
-        return self.final(x.features) if final else x.features
+        feats = x.features if rows is None else x.features.index_select(0, rows)
+        return self.final(feats) if final else feats
 
     # -- point level -------------------------------------------------------------------------
     def forward(self, points: Tensor, time_index: Tensor, batch_index: Tensor) -> Tensor:
@@ -182,8 +186,8 @@ class SparseUNet4D(nn.Module):
         points of a batch, what the point-wise heads classify), in the order given;
         ``final=False``: the last block's (len(rows), p7) features (see :meth:`forward_voxels`)."""
         vox = self.voxelize(points, time_index, batch_index)
-        feats = self.forward_voxels(vox, final=final)
-        return feats.index_select(0, vox.point_to_voxel.index_select(0, rows.long()))
+        # the final Linear on the requested points' voxels only (12 % of a cpu-small MOS step)
+        return self.forward_voxels(vox, vox.point_to_voxel.index_select(0, rows.long()), final)
 
     def forward_current(
         self, points: Tensor, time_index: Tensor, batch_index: Tensor, current: int = 0
@@ -193,9 +197,8 @@ class SparseUNet4D(nn.Module):
         ``point_ids`` index the input points with ``time_index == current`` (input order).
         """
         vox = self.voxelize(points, time_index, batch_index)
-        feats = self.forward_voxels(vox)
         ids = torch.nonzero(time_index == current, as_tuple=False).squeeze(1)
-        return feats.index_select(0, vox.point_to_voxel.index_select(0, ids)), ids
+        return self.forward_voxels(vox, vox.point_to_voxel.index_select(0, ids)), ids
 
     # -- export ------------------------------------------------------------------------------
     def export(self) -> dict[str, Any]:

@@ -29,21 +29,10 @@ from typing import Any
 import torch
 from torch import Tensor
 
+from topmos.models import sparse_cpu
+
 PAD = 2  # max kernel radius supported by the key linearisation (5-wide kernels)
 MAP_OFFSET_CHUNK = 8  # kernel offsets per searchsorted call when building SubM maps
-NARROW = 8  # matmuls with at most this many output columns are done as the transposed product
-
-
-def _mm(a: Tensor, b: Tensor) -> Tensor:
-    """``a @ b`` for (P, I) x (I, O). For O <= NARROW the product is computed as ``(b^T a^T)^T``.
-
-    MKL's fp32 GEMM is slow for tall-skinny outputs with few columns (measured on the 2-core AMD
-    EPYC VM: (35000, 8) x (8, 8) 0.42 ms, the transposed product 0.13 ms); the result is then a
-    transposed view, which ``index_add_`` / ``+=`` accept as is.
-    """
-    if b.shape[1] <= NARROW and a.shape[0] > b.shape[1]:
-        return torch.mm(b.t(), a.t()).t()
-    return a @ b
 
 
 @dataclass
@@ -58,13 +47,86 @@ class KernelMap:
     out_idx: list[Tensor]
     n_out: int
     identity: int = -1
+    _flat: FlatMap | None = field(default=None, repr=False, compare=False)
 
     def transposed(self, n_in: int) -> KernelMap:
         """The map with inputs and outputs swapped (for the transposed conv); ``n_in`` = new n_out."""
-        return KernelMap(self.out_idx, self.in_idx, n_in, self.identity)
+        t = KernelMap(self.out_idx, self.in_idx, n_in, self.identity)
+        if self._flat is not None:
+            f = self._flat
+            t._flat = FlatMap(f.out_all, f.in_all, f.starts, f.active)
+        return t
 
     def num_pairs(self) -> int:
         return int(sum(int(i.numel()) for i in self.in_idx))
+
+    @classmethod
+    def from_flat(
+        cls, in_all: Tensor, out_all: Tensor, sizes: list[int], n_out: int, identity: int = -1
+    ) -> KernelMap:
+        """A map whose per-offset pairs are views of ``in_all`` / ``out_all`` (offset order, the
+        identity offset with 0 rows there and ``arange(n_out)`` as its pairs)."""
+        ins, outs = list(in_all.split(sizes)), list(out_all.split(sizes))
+        if identity >= 0:
+            ar = torch.arange(n_out, device=in_all.device)
+            ins[identity], outs[identity] = ar, ar
+        kmap = cls(ins, outs, n_out, identity)
+        starts = [0]
+        for n in sizes:
+            starts.append(starts[-1] + n)
+        active = [k for k, n in enumerate(sizes) if n > 0 and k != identity]
+        kmap._flat = FlatMap(in_all, out_all, starts, active)
+        return kmap
+
+    def flat(self) -> FlatMap:
+        """The non-identity pairs concatenated in offset order (built once, cached)."""
+        if self._flat is None:
+            ks = [k for k in range(len(self.in_idx)) if k != self.identity]
+            sizes = [
+                int(self.in_idx[k].numel()) if k != self.identity else 0
+                for k in range(len(self.in_idx))
+            ]
+            starts = [0]
+            for n in sizes:
+                starts.append(starts[-1] + n)
+            empty = torch.empty(0, dtype=torch.int64, device=self.in_idx[0].device)
+            ins = [self.in_idx[k] for k in ks]
+            outs = [self.out_idx[k] for k in ks]
+            self._flat = FlatMap(
+                torch.cat(ins) if ins else empty,
+                torch.cat(outs) if outs else empty,
+                starts,
+                [k for k in ks if sizes[k] > 0],
+            )
+        return self._flat
+
+
+@dataclass
+class FlatMap:
+    """``in_all`` / ``out_all``: (P,) pairs of the non-identity offsets in offset order; offset k's
+    pairs are rows ``starts[k] : starts[k + 1]``; ``active``: the offsets with pairs."""
+
+    in_all: Tensor
+    out_all: Tensor
+    starts: list[int]
+    active: list[int]
+
+    def groups(self, max_rows: int) -> list[list[tuple[int, int, int]]]:
+        """Runs of ``(offset, row start, row stop)`` segments of at most ``max_rows`` rows in all:
+        consecutive active offsets, an offset with more rows split into several runs."""
+        out: list[list[tuple[int, int, int]]] = []
+        rows = max_rows
+        for k in self.active:
+            a, b = self.starts[k], self.starts[k + 1]
+            while a < b:
+                if rows >= max_rows:
+                    out.append([])
+                    rows = 0
+                n = min(b - a, max_rows - rows)
+                out[-1].append((k, a, a + n))
+                rows += n
+                a += n
+        return out
 
 
 @dataclass
@@ -135,27 +197,32 @@ def subm_kernel_map(
     num_k = offs.shape[0]
     center = num_k // 2
     dkeys = offset_keys(offs[:center], spatial_shape)  # first half; the rest is mirrored
-    in_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
-    out_idx: list[Tensor] = [torch.empty(0, dtype=torch.int64, device=device)] * num_k
-    # a few offsets per searchsorted call: (chunk, N) temporaries stay small (fewer fresh pages,
-    # better cache use) instead of (K/2, N) int64 blocks of ~50-75 MB at 150k sites
-    chunk = MAP_OFFSET_CHUNK if n > 0 else center
-    for start in range(0, center if n > 0 else 0, chunk):
-        stop = min(center, start + chunk)
-        queries = skeys.unsqueeze(0) + dkeys[start:stop].unsqueeze(1)  # sorted along each row
-        pos = torch.searchsorted(skeys, queries).clamp_(max=n - 1)
-        hit_k, hit_col = torch.nonzero(skeys[pos] == queries, as_tuple=True)  # row-major: by k
-        o_all = perm[hit_col]  # output row (sorted position -> row)
-        i_all = perm[pos[hit_k, hit_col]]  # its neighbour at o + d_k
-        counts = torch.bincount(hit_k, minlength=stop - start).tolist()
-        for j, (i, o) in enumerate(zip(i_all.split(counts), o_all.split(counts), strict=True)):
-            k = start + j
-            in_idx[k], out_idx[k] = i, o
-            # mirror: offset -d_k has kernel index num_k - 1 - k, pair (o, i)
-            in_idx[num_k - 1 - k], out_idx[num_k - 1 - k] = o, i
-    ar = torch.arange(n, device=device)
-    in_idx[center], out_idx[center] = ar, ar
-    return KernelMap(in_idx, out_idx, n, identity=center)
+    if n > 0 and device.type == "cpu" and sparse_cpu.NUMBA_AVAILABLE:
+        # runs of offsets that differ only in the last two coordinates (z, t)
+        lead = offs[:center, :-2].tolist()
+        groups = [j for j in range(center) if j == 0 or lead[j] != lead[j - 1]] + [center]
+        counts, i_all, o_all = sparse_cpu.subm_pairs(skeys, perm, dkeys, groups)
+    else:
+        counts, i_parts, o_parts = [], [], []
+        # a few offsets per searchsorted call: (chunk, N) temporaries stay small (fewer fresh
+        # pages, better cache use) instead of (K/2, N) int64 blocks of ~50-75 MB at 150k sites
+        for start in range(0, center if n > 0 else 0, MAP_OFFSET_CHUNK):
+            stop = min(center, start + MAP_OFFSET_CHUNK)
+            queries = skeys.unsqueeze(0) + dkeys[start:stop].unsqueeze(1)  # sorted along rows
+            pos = torch.searchsorted(skeys, queries).clamp_(max=n - 1)
+            hit_k, hit_col = torch.nonzero(skeys[pos] == queries, as_tuple=True)  # by k
+            o_parts.append(perm[hit_col])  # output row (sorted position -> row)
+            i_parts.append(perm[pos[hit_k, hit_col]])  # its neighbour at o + d_k
+            counts += torch.bincount(hit_k, minlength=stop - start).tolist()
+        if n == 0:
+            counts = [0] * center
+        empty = torch.empty(0, dtype=torch.int64, device=device)
+        i_all = torch.cat(i_parts) if i_parts else empty
+        o_all = torch.cat(o_parts) if o_parts else empty
+    # mirror: offset -d_k (kernel index K - 1 - k) has the pairs (o, i) of offset k
+    in_all = torch.cat([i_all, *reversed(o_all.split(counts))])
+    out_all = torch.cat([o_all, *reversed(i_all.split(counts))])
+    return KernelMap.from_flat(in_all, out_all, [*counts, 0, *reversed(counts)], n, center)
 
 
 def down_kernel_map(
@@ -170,6 +237,8 @@ def down_kernel_map(
     kernels, offsets ``[0, 1]`` in t: the output at time t also reads the inputs at t + 1 (kernel
     index ``2 k + 1``); the output sites stay the coarse sites of the inputs.
     """
+    if time_kernel not in (1, 2):
+        raise ValueError(f"time_kernel must be 1 or 2, got {time_kernel}")
     device = indices.device
     st = torch.tensor(list(stride), dtype=torch.int64, device=device)
     idx = indices.long()
@@ -192,10 +261,6 @@ def down_kernel_map(
         num_k *= int(s)
     order = torch.argsort(kidx, stable=True)
     counts = torch.bincount(kidx, minlength=num_k).tolist()
-    in_sorted = order
-    out_sorted = inverse[order]
-    in_idx = list(torch.split(in_sorted, counts))
-    out_idx = list(torch.split(out_sorted, counts))
     if time_kernel == 2:
         if int(stride[-1]) != 1:
             raise ValueError(f"time_kernel 2 needs stride 1 in t, got stride {tuple(stride)}")
@@ -214,29 +279,92 @@ def down_kernel_map(
             sel1 = sel[hit[sel]]
             in_idx2.append(inputs[sel1])
             out_idx2.append(pos[sel1])
-        in_idx, out_idx = in_idx2, out_idx2
-    elif time_kernel != 1:
-        raise ValueError(f"time_kernel must be 1 or 2, got {time_kernel}")
-    return KernelMap(in_idx, out_idx, int(ukeys.numel())), out_indices, out_shape
+        return KernelMap(in_idx2, out_idx2, int(ukeys.numel())), out_indices, out_shape
+    kmap = KernelMap.from_flat(order, inverse[order], counts, int(ukeys.numel()))
+    return kmap, out_indices, out_shape
+
+
+GROUP_FLOATS = 1 << 18  # rows per group: gather / GEMM-output buffers of 1 MB (fp32) stay in L2
+
+
+def _scatter_add(out: Tensor, index: Tensor, src: Tensor) -> None:
+    """``out[index] += src`` in row order (repeats allowed)."""
+    if sparse_cpu.can_scatter(out) and src.dtype == out.dtype:
+        sparse_cpu.scatter_add_rows(out, index, src)
+    else:
+        out.index_add_(0, index, src)
+
+
+def _grouped(
+    x: Tensor,
+    rows: Tensor,
+    flat: FlatMap,
+    mats: list[Tensor],
+    c_out: int,
+    out: Tensor | None,
+    scatter_rows: Tensor,
+    gather_extra: Tensor | None = None,
+    extra_rows: Tensor | None = None,
+    each: Any = None,
+) -> None:
+    """For every group of offsets: gather ``x[rows]``, ``y_k = x_k @ mats[k]`` per offset,
+    ``out[scatter_rows] += y`` (skipped when ``out`` is None).
+
+    ``mats[k]``: (C_in, C_out) views. ``each(k, xg_k, extra_k)`` is called per offset with the
+    gathered rows and, if ``gather_extra`` is given, ``gather_extra[extra_rows]`` (the weight
+    gradient's second operand).
+    """
+    c_in = x.shape[1]
+    width = max(c_in, c_out, gather_extra.shape[1] if gather_extra is not None else 1)
+    max_rows = max(1, GROUP_FLOATS // width)
+    groups = flat.groups(max_rows)
+    if not groups:
+        return
+    cap = max(g[-1][2] - g[0][1] for g in groups)
+    bx = x.new_empty(cap, c_in)
+    by = x.new_empty(cap, c_out)
+    be = gather_extra.new_empty(cap, gather_extra.shape[1]) if gather_extra is not None else None
+    for g in groups:
+        r0, r1 = g[0][1], g[-1][2]
+        n = r1 - r0
+        xg = torch.index_select(x, 0, rows[r0:r1], out=bx[:n])
+        eg = None
+        if gather_extra is not None and extra_rows is not None and be is not None:
+            eg = torch.index_select(gather_extra, 0, extra_rows[r0:r1], out=be[:n])
+        for k, a, b in g:
+            a, b = a - r0, b - r0
+            if each is not None:
+                each(k, xg[a:b], None if eg is None else eg[a:b])
+            if out is None:
+                continue
+            torch.mm(xg[a:b], mats[k], out=by[a:b])
+        if out is not None:
+            _scatter_add(out, scatter_rows[r0:r1], by[:n])
 
 
 class SparseConvFunction(torch.autograd.Function):
-    """``out[o] = sum_k sum_{(i, o) in map_k} x[i] @ W[k]`` with W as (K, C_in, C_out).
+    """``out[o] = sum_k sum_{(i, o) in map_k} W[:, k] x[i]`` with W as (C_out, K, C_in) (KRSC).
 
     A custom Function (not plain autograd) so backward does not allocate one (N, C) zero tensor per
-    offset: ``gW[k] = x[i_k]^T g[o_k]`` and ``gx.index_add_(0, i_k, g[o_k] @ W[k]^T)``.
+    offset: ``gW[:, k] = g[o_k]^T x[i_k]`` and ``gx[i_k] += g[o_k] W[:, k]``. Offsets are processed
+    in groups of a few MB: one gather of all their input rows into a reused buffer, one GEMM per
+    offset into a reused buffer, one scatter-add (see :mod:`topmos.models.sparse_cpu`); the SubM
+    centre is a plain GEMM. The weight is used in the parameter's own KRSC layout (BLAS reads the
+    strided per-offset slices), so no copy of it is made.
     """
 
     @staticmethod
     def forward(ctx: Any, x: Tensor, weight: Tensor, kmap: KernelMap) -> Tensor:  # type: ignore[override]
         ctx.save_for_backward(x, weight)
         ctx.kmap = kmap
-        out = x.new_zeros(kmap.n_out, weight.shape[2])
-        for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
-            if k == kmap.identity:
-                out += _mm(x, weight[k])
-            elif i.numel() > 0:
-                out.index_add_(0, o, _mm(x.index_select(0, i), weight[k]))
+        c_out = weight.shape[0]
+        mats = weight.permute(1, 2, 0).unbind(0)  # (C_in, C_out) views
+        if kmap.identity >= 0:
+            out = x @ mats[kmap.identity]
+        else:
+            out = x.new_zeros(kmap.n_out, c_out)
+        flat = kmap.flat()
+        _grouped(x, flat.in_all, flat, mats, c_out, out, flat.out_all)
         return out
 
     @staticmethod
@@ -245,38 +373,35 @@ class SparseConvFunction(torch.autograd.Function):
         kmap: KernelMap = ctx.kmap
         grad_out = grad_out.contiguous()
         need_x, need_w = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
-        gx = torch.zeros_like(x) if need_x else None
+        c_in = weight.shape[2]
+        mats = weight.unbind(1)  # (C_out, C_in) views: g @ W[:, k]
+        c = kmap.identity
+        gx = None
+        if need_x:
+            gx = grad_out @ mats[c] if c >= 0 else x.new_zeros(x.shape)
         gw = torch.zeros_like(weight) if need_w else None
-        # the (C_in, P) x (P, C_out) weight-gradient GEMM is faster as (C_out, P) x (P, C_in)
-        # when C_out is narrow (same MKL effect as in _mm)
-        gw_t = weight.shape[2] <= NARROW
-        for k, (i, o) in enumerate(zip(kmap.in_idx, kmap.out_idx, strict=True)):
-            if k == kmap.identity:
-                if gw is not None:
-                    gw[k] = (grad_out.t() @ x).t() if gw_t else x.t() @ grad_out
-                if gx is not None:
-                    gx += _mm(grad_out, weight[k].t())
-            elif i.numel() > 0:
-                g = grad_out.index_select(0, o)
-                if gw is not None:
-                    xi = x.index_select(0, i)
-                    gw[k] = (g.t() @ xi).t() if gw_t else xi.t() @ g
-                if gx is not None:
-                    gx.index_add_(0, i, _mm(g, weight[k].t()))
+        if gw is not None and c >= 0:
+            torch.mm(grad_out.t(), x, out=gw[:, c])
+        flat = kmap.flat()
+        each = None
+        if gw is not None:
+
+            def each(k: int, g_k: Tensor, x_k: Tensor | None) -> None:
+                gw[:, k].addmm_(g_k.t(), x_k)  # an offset may come in several segments
+
+        if gx is not None or gw is not None:
+            _grouped(
+                grad_out, flat.out_all, flat, mats, c_in, gx,
+                flat.in_all, x if gw is not None else None, flat.in_all, each,
+            )  # fmt: skip
         return gx, gw, None
-
-
-def krsc_to_kio(weight: Tensor) -> Tensor:
-    """spconv KRSC weight ``[C_out, k0..k3, C_in]`` -> ``[K, C_in, C_out]`` (same kernel order)."""
-    c_out, c_in = weight.shape[0], weight.shape[-1]
-    # contiguous: per-offset matmuls on a strided view are several times slower
-    return weight.reshape(c_out, -1, c_in).permute(1, 2, 0).contiguous()
 
 
 def sparse_conv(x: Tensor, weight_krsc: Tensor, kmap: KernelMap) -> Tensor:
     """Apply a sparse conv; autocast-aware (casts to the autocast dtype, like ``custom_fwd``)."""
     device_type = x.device.type
-    w = krsc_to_kio(weight_krsc)
+    c_out, c_in = weight_krsc.shape[0], weight_krsc.shape[-1]
+    w = weight_krsc.reshape(c_out, -1, c_in)  # (C_out, K, C_in): a view of the parameter
     if torch.is_autocast_enabled(device_type):
         dtype = torch.get_autocast_dtype(device_type)
         x, w = x.to(dtype), w.to(dtype)
