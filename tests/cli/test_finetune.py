@@ -79,6 +79,8 @@ def test_evaluate_and_predict_commands(tmp_path):
     res = runner.invoke(app, ["predict", str(ckpt), str(folder), "--accelerator", "cpu"])
     assert res.exit_code == 0, res.output
     assert "scans/s" in res.output and "wrote 3 masks" in res.output
+    # the checkpoint's stride and crop are applied, and said
+    assert "the checkpoint's window: " in res.output and "at stride " in res.output
     names = ["000.npy", "001.npy", "002.npy"]
     assert sorted(p.name for p in (folder / "predictions").iterdir()) == names
     # --out leaves the scan folder alone; the old --device spelling still works (hidden)

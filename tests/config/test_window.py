@@ -51,3 +51,14 @@ def test_flat_window_fields_of_older_settings_are_read():
     assert (d.window.n_past, d.window.n_input) == (1, 2)
     with pytest.raises(ValidationError):
         DataSettings.model_validate({"window": {"n_pats": 3}})
+
+
+def test_describe_names_what_the_window_applies():
+    w = SampleWindow(n_input=4, stride=5, crop=[[-10, 10], [-20, 20], [-3, 1.5]], min_range=2.5)
+    text = w.describe()
+    assert text == (
+        "4 input scans at stride 5, crop x[-10, 10] y[-20, 20] z[-3, 1.5] m, min_range 2.5 m, "
+        "no ego box"
+    )
+    assert "no crop" in SampleWindow(crop=None).describe()
+    assert SampleWindow(ego_box="auto").describe().endswith("the dataset's ego box")

@@ -138,6 +138,27 @@ class SampleWindow(Config):
         ahead = self.n_future * self.stride
         return list(range(back, n_scans - ahead))
 
+    def describe(self) -> str:
+        """One line of what this window applies to a scan (printed by ``predict``, which takes
+        the checkpoint's window rather than options of its own)."""
+        crop = (
+            "no crop"
+            if self.crop is None
+            else "crop "
+            + " ".join(
+                f"{a}[{lo:g}, {hi:g}]" for a, (lo, hi) in zip("xyz", self.crop.pairs, strict=True)
+            )
+            + " m"
+        )
+        if self.ego_box is None:
+            ego = "no ego box"
+        else:
+            ego = "the dataset's ego box" if self.ego_box == "auto" else "an ego box"
+        return (
+            f"{self.n_input} input scans at stride {self.stride}, {crop}, "
+            f"min_range {self.min_range:g} m, {ego}"
+        )
+
     def for_targets(self) -> SampleWindow:
         """The part that fixes the adjacent scans of a sample (what an overlap-cache entry is
         computed from): no encoder input besides the current scan, every keyframe."""

@@ -367,6 +367,8 @@ def predict_folder(
     write ``out_dir/<sequence>/predictions/<name>.npy`` instead (the scan folders stay untouched).
     """
     model = load_finetuned(checkpoint, engine=engine)
+    if console is not None:  # the checkpoint decides these, not an option: say what they are
+        console.print(f"the checkpoint's window: {model.config.data.window.describe()}")
     estimated = None
     if estimate_poses:
         estimated = estimate_missing_poses(scans_dir, odometry, progress=progress, console=console)
