@@ -21,7 +21,10 @@ def test_info_and_show(tmp_path):
     write_kitti_sequence(seq, tmp_path / "k", 8)
     res = runner.invoke(app, ["info", str(tmp_path / "k")], terminal_width=80)
     assert res.exit_code == 0, res.output
-    assert "…" not in res.output and max(map(len, res.output.splitlines())) <= 80
+    # every line but the one naming the (arbitrarily long) dataset path fits 80 columns
+    lines = [line for line in res.output.splitlines() if str(tmp_path) not in line]
+    assert "…" not in res.output and max(map(len, lines)) <= 80
+    assert f"kitti dataset {tmp_path / 'k'}" in res.output
     n_pts = sum(len(s) for s in seq)
     assert f"{n_pts:,}" in res.output  # total points
     rows = [[c.strip() for c in line.split("│")[1:-1]] for line in res.output.splitlines()]

@@ -28,7 +28,9 @@ def info(
     out = console()
     res = dataset_info(data, kind, split, reader_options(option), max_scans, console=out)
     # two tables, each within 80 columns: point shares, then moving objects per class group
-    table = Table(title=f"{res.kind} dataset {res.root}: points by MOS state")
+    # the path goes on a line of its own: a long one must not push the tables past 80 columns
+    out.print(f"{res.kind} dataset {res.root}")
+    table = Table(title="points by MOS state")
     for col in ("sequence", "scans", "points", "static %", "moving %", "unknown %", "ego %"):
         table.add_column(col, justify="right")
     objects = Table(title="moving objects per class group (annotated objects)")
