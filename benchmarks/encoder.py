@@ -246,14 +246,17 @@ def compare_me(args: argparse.Namespace) -> None:
                         print(f"ME {plan} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
                     else:
                         runs.append(("ME", float(m.group(1)), float(m.group(2)), load))
-                variants = [(e, e, None) for e in engines]
+                variants = [(e, e, None, "tuned") for e in engines]
+                if args.system_malloc:
+                    variants += [(f"{e}-sysmalloc", e, None, "system") for e in engines]
                 if args.before_src:
-                    variants += [(f"{e}-before", e, args.before_src) for e in engines]
-                for name, engine, src in variants:
+                    variants += [(f"{e}-before", e, args.before_src, "tuned") for e in engines]
+                for name, engine, src, alloc in variants:
                     cmd = [sys.executable, __file__, "--single-shared", "--engines", engine]
                     cmd += ["--plans", plan, "--voxels", args.voxels, "--threads", str(threads)]
                     cmd += ["--iters", str(args.iters)]
                     env = me_env(threads)  # the same pinning for topmos (torch threads are set too)
+                    env["TOPMOS_ALLOCATOR"] = alloc  # topmos.allocator, as the CLI
                     if src:
                         env["PYTHONPATH"] = str(Path(src).resolve())
                     load = os.getloadavg()[0]
@@ -313,10 +316,20 @@ def main() -> None:
         default=None,
         help="--compare-me: also run the engines from this src folder (e.g. a checkout of main)",
     )
+    ap.add_argument(
+        "--system-malloc",
+        action="store_true",
+        help="--compare-me: also run the engines with glibc's default allocator settings "
+        "(TOPMOS_ALLOCATOR=system; topmos.allocator)",
+    )
     ap.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--single-shared", action="store_true", help=argparse.SUPPRESS)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
+    if args.single or args.single_shared:
+        from topmos.allocator import tune_cpu_allocator
+
+        tune_cpu_allocator()  # what the CLI's processes do (TOPMOS_ALLOCATOR=system: off)
     if args.compare_me:
         if args.omp_passive:
             OMP_ENV["OMP_WAIT_POLICY"] = "PASSIVE"

@@ -23,12 +23,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import resource
 import statistics
 import subprocess
 import sys
 import tempfile
 import time
+from itertools import product
 from pathlib import Path
 from typing import Any
 
@@ -39,6 +41,9 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     """Benchmark one (task, engine, threads) in this process; returns the figures."""
     import torch
 
+    from topmos.allocator import tune_cpu_allocator
+
+    allocator = "tuned" if tune_cpu_allocator() else "system"
     torch.set_num_threads(args.threads_one)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     from topmos.config import build
@@ -92,6 +97,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
                 infer.append(time.perf_counter() - t)
     head = module.net.head
     out = {
+        "allocator": allocator,
         "task": task,
         "engine": module.net.encoder.engine,
         "threads": args.threads_one,
@@ -126,6 +132,18 @@ def prepare(args: argparse.Namespace, tmp: Path) -> Path:
     return root
 
 
+def _allocators(p: argparse.ArgumentParser, text: str) -> list[str]:
+    names = [a.strip() for a in text.split(",") if a.strip()]
+    if not names or set(names) - {"tuned", "system"}:
+        p.error(f"--allocators: expected tuned and/or system, got {text!r}")
+    return names
+
+
+def _env(allocator: str) -> dict[str, str]:
+    """The benchmark process's environment with TOPMOS_ALLOCATOR set (topmos.allocator)."""
+    return {**os.environ, "TOPMOS_ALLOCATOR": allocator}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", default=",".join(TASKS))
@@ -138,6 +156,12 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--device", default="cpu")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every run")
+    p.add_argument(
+        "--allocators",
+        default="tuned",
+        help="tuned (topmos.allocator, what the CLI does), system (glibc defaults) or both: "
+        "tuned,system (before/after in one run)",
+    )
     p.add_argument("--one", help=argparse.SUPPRESS)
     p.add_argument("--engine-one", help=argparse.SUPPRESS)
     p.add_argument("--threads-one", type=int, help=argparse.SUPPRESS)
@@ -149,6 +173,7 @@ def main() -> None:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     if set(tasks) - set(TASKS):
         p.error(f"unknown tasks {sorted(set(tasks) - set(TASKS))}; choose from {', '.join(TASKS)}")
+    allocators = _allocators(p, args.allocators)
     rows = []
     with tempfile.TemporaryDirectory(prefix="topmos_bench_ft_") as tmp:
         t0 = time.perf_counter()
@@ -160,10 +185,10 @@ def main() -> None:
         )
         for task in tasks:
             for engine in args.engines.split(","):
-                for threads in args.threads.split(","):
+                for threads, alloc in product(args.threads.split(","), allocators):
                     cmd = [sys.executable, __file__, "--one", task, "--engine-one", engine]
                     cmd += ["--threads-one", threads, "--data", str(root), *sys.argv[1:]]
-                    proc = subprocess.run(cmd, capture_output=True, text=True)
+                    proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(alloc))
                     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
                     if proc.returncode != 0 or not line:
                         print(f"{task} {engine} {threads}: FAILED (exit {proc.returncode})")
@@ -172,13 +197,13 @@ def main() -> None:
                     rows.append(json.loads(line[-1][len("RESULT ") :]))
     mem = "peak MB (growth)" if args.device == "cpu" else "peak CUDA MB"
     print(
-        f"{'task':<7} {'engine':<7} {'threads':>7} {'points':>7} {'head k':>7} {'step s':>8} "
+        f"{'task':<7} {'engine':<7} {'malloc':<6} {'threads':>7} {'points':>7} {'head k':>7} {'step s':>8} "
         f"{'infer smp/s':>11} {mem:>17}"
     )
     for r in rows:
         m = f"{r['peak_MB']:.0f}" + (f" ({r['growth_MB']:.0f})" if "growth_MB" in r else "")
         print(
-            f"{r['task']:<7} {r['engine']:<7} {r['threads']:>7} {r['points']:>7} "
+            f"{r['task']:<7} {r['engine']:<7} {r['allocator']:<6} {r['threads']:>7} {r['points']:>7} "
             f"{r['head_params_k']:>7.1f} {r['step_s']:>8.3f} {r['samples_per_s']:>11.2f} {m:>17}"
         )
 

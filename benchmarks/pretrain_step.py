@@ -51,6 +51,9 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     """Benchmark ``args.one`` in this process; returns the figures."""
     import torch
 
+    from topmos.allocator import tune_cpu_allocator
+
+    allocator = "tuned" if tune_cpu_allocator() else "system"
     torch.set_num_threads(args.threads)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     from topmos.config import build
@@ -111,6 +114,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
         if k > 0:
             task_times.append(time.perf_counter() - t)
     out = {
+        "allocator": allocator,
         "method": method,
         "batch": n,
         "points": int(batch["points"].shape[0]),
@@ -175,6 +179,20 @@ def prepare(args: argparse.Namespace, tmp: Path) -> tuple[Path, Path]:
     return root, cache
 
 
+def _allocators(p: argparse.ArgumentParser, text: str) -> list[str]:
+    names = [a.strip() for a in text.split(",") if a.strip()]
+    if not names or set(names) - {"tuned", "system"}:
+        p.error(f"--allocators: expected tuned and/or system, got {text!r}")
+    return names
+
+
+def _env(allocator: str) -> dict[str, str]:
+    """The benchmark process's environment with TOPMOS_ALLOCATOR set (topmos.allocator)."""
+    import os
+
+    return {**os.environ, "TOPMOS_ALLOCATOR": allocator}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--methods", default=",".join(METHODS))
@@ -191,6 +209,12 @@ def main() -> None:
     p.add_argument("--n-input", type=int, default=2)
     p.add_argument("--n-adjacent", type=int, default=2, help="past and future adjacent scans")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every method")
+    p.add_argument(
+        "--allocators",
+        default="tuned",
+        help="tuned (topmos.allocator, what the CLI does), system (glibc defaults) or both: "
+        "tuned,system (before/after in one run)",
+    )
     p.add_argument("--one", help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)
     p.add_argument("--cache", help=argparse.SUPPRESS)
@@ -214,23 +238,24 @@ def main() -> None:
         )
         rows = []
         for m in methods:
-            cmd = [sys.executable, __file__, "--one", m, "--data", str(root), "--cache", str(cache)]
-            cmd += sys.argv[1:]
-            proc = subprocess.run(cmd, capture_output=True, text=True)
-            line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
-            if proc.returncode != 0 or not line:
-                print(f"{m}: FAILED (exit {proc.returncode})\n{proc.stderr[-3000:]}")
-                continue
-            rows.append(json.loads(line[-1][len("RESULT ") :]))
+            for alloc in _allocators(p, args.allocators):
+                cmd = [sys.executable, __file__, "--one", m, "--data", str(root)]
+                cmd += ["--cache", str(cache), *sys.argv[1:]]
+                proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(alloc))
+                line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
+                if proc.returncode != 0 or not line:
+                    print(f"{m}: FAILED (exit {proc.returncode})\n{proc.stderr[-3000:]}")
+                    continue
+                rows.append(json.loads(line[-1][len("RESULT ") :]))
     mem = "peak MB (growth)" if args.device == "cpu" else "peak CUDA MB"
     print(
-        f"{'method':<7} {'points':>7} {'params M':>9} {'decoder M':>9} {'data s/smp':>10} "
+        f"{'method':<7} {'malloc':<6} {'points':>7} {'params M':>9} {'decoder M':>9} {'data s/smp':>10} "
         f"{'step s':>8} {'task s':>8} {mem:>17} {'loss first->last':>18}"
     )
     for r in rows:
         m = f"{r['peak_MB']:.0f}" + (f" ({r['growth_MB']:.0f})" if "growth_MB" in r else "")
         print(
-            f"{r['method']:<7} {r['points']:>7} {r['params_M']:>9.3f} {r['decoder_params_M']:>9.3f} "
+            f"{r['method']:<7} {r['allocator']:<6} {r['points']:>7} {r['params_M']:>9.3f} {r['decoder_params_M']:>9.3f} "
             f"{r['data_s_per_sample']:>10.3f} {r['step_s']:>8.3f} {r['task_s']:>8.3f} {m:>17} "
             f"{r['loss_first']:>8.4f}->{r['loss_last']:.4f}"
         )

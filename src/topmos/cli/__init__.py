@@ -18,6 +18,9 @@ def version() -> None:
 
 
 def main() -> None:
+    from topmos.allocator import tune_cpu_allocator
+
+    tune_cpu_allocator()  # reuse freed activations instead of fresh pages (topmos.allocator)
     app()
 
 

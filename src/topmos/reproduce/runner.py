@@ -35,6 +35,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+from topmos.allocator import tune_cpu_allocator
 from topmos.io import atomic_write
 from topmos.reproduce.dag import (
     DONE,
@@ -97,8 +98,10 @@ def _die_with_parent() -> None:
 
 
 def worker_init(threads: int) -> None:
-    """Initializer of a local worker process: die with the runner, ``threads`` torch threads."""
+    """Initializer of a local worker process: die with the runner, ``threads`` torch threads,
+    the CPU allocator setting of the CLI (:mod:`topmos.allocator`)."""
     _die_with_parent()
+    tune_cpu_allocator()
     os.environ.setdefault("OMP_NUM_THREADS", str(threads))
     import torch
 
