@@ -52,7 +52,9 @@ def test_forward_current_selects_current_scan_points():
         full = m(pts, t, b)
         cur, ids = m.forward_current(pts, t, b)
     assert torch.equal(ids, torch.nonzero(t == 0).squeeze(1))
-    assert torch.equal(cur, full[ids])
+    # the head runs on fewer rows: a BLAS may block that GEMM differently (last bits differ on
+    # AVX-512 machines), so equal to float64 rounding, not bit for bit
+    torch.testing.assert_close(cur, full[ids], rtol=1e-12, atol=1e-12)
     # points in one voxel share features; points in different voxels generally do not
     vox = m.voxelize(pts, t, b)
     same = vox.point_to_voxel == vox.point_to_voxel[0]
