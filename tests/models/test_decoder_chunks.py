@@ -5,7 +5,8 @@ from __future__ import annotations
 import pytest
 import torch
 
-from topmos.models.heads import OccupancyDecoder
+from topmos.models.encoding import positional_encoding_4d
+from topmos.models.heads import MLP, OccupancyDecoder
 
 
 def _inputs(n: int = 50, k: int = 1003, seed: int = 0):
@@ -78,3 +79,87 @@ def test_bad_chunk_settings():
         OccupancyDecoder(32, [16], chunk_size=0)
     with pytest.raises(ValueError, match="batch"):
         OccupancyDecoder(32, [16], norm="batch", chunk_size=10)
+
+
+# -- the factorised first layer equals the literal formula h(pe + F[i]) ---------------------------
+
+
+def _reference(dec: OccupancyDecoder, feats, pos, times, beam) -> torch.Tensor:
+    """``mlp(pe(o, t) + F[beam])`` written out, as in the paper (no factorisation)."""
+    xyzt = torch.cat([pos, times.to(pos.dtype)[:, None]], dim=1)
+    pe = positional_encoding_4d(xyzt, dec.dim, scale_xyz=dec.scale_xyz, scale_t=dec.scale_t)
+    return dec.mlp(pe.to(feats.dtype) + feats[beam.long()])
+
+
+def _forward_and_grads(fn, dec: OccupancyDecoder, feats: torch.Tensor, *args):
+    """Output and the gradients w.r.t. F and every parameter of a fixed weighted sum of it."""
+    dec.zero_grad(set_to_none=True)
+    f = feats.clone().requires_grad_()
+    out = fn(f, *args)
+    # uneven weights so a permuted or mis-gathered row cannot cancel out
+    w = torch.linspace(-1.0, 2.0, out.numel(), dtype=out.dtype).view_as(out)
+    (out * w).sum().backward()
+    zero = torch.zeros(())
+    grads = [f.grad] + [zero if p.grad is None else p.grad.clone() for p in dec.parameters()]
+    return out.detach(), grads
+
+
+def _decoder(norm, chunk) -> OccupancyDecoder:
+    torch.manual_seed(3)
+    dec = OccupancyDecoder(32, [24, 16], norm=norm, chunk_size=chunk).double()
+    with torch.no_grad():  # non-trivial biases and norm affines so wrong bias handling shows
+        for p in dec.parameters():
+            p.add_(torch.randn_like(p) * 0.3)
+    return dec
+
+
+@pytest.mark.parametrize("beam_dtype", [torch.int32, torch.int64])
+@pytest.mark.parametrize(
+    ("norm", "chunk"),
+    [(None, None), (None, 97), (None, 1000), ("layer", None), ("layer", 97), ("batch", None)],
+)
+@pytest.mark.parametrize("k", [0, 2, 1003])
+def test_factorised_first_layer_equals_formula(norm, chunk, beam_dtype, k):
+    dec = _decoder(norm, chunk)
+    feats, pos, times, beam = _inputs(k=k, seed=5)
+    beam = beam.to(beam_dtype)
+    got, got_grads = _forward_and_grads(dec, dec, feats, pos, times, beam)
+    ref, ref_grads = _forward_and_grads(
+        lambda f, *a: _reference(dec, f, *a), dec, feats, pos, times, beam
+    )
+    assert got.shape == ref.shape == (k, 3) and got.dtype == torch.float64
+    torch.testing.assert_close(got, ref, atol=1e-10, rtol=1e-10)
+    names = ["F"] + [n for n, _ in dec.named_parameters()]
+    for name, a, b in zip(names, got_grads, ref_grads, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-10, rtol=1e-10, msg=lambda m, n=name: f"{n}: {m}")
+    if k:
+        assert float(got_grads[0].abs().sum()) > 0 and float(got_grads[1].abs().sum()) > 0
+
+
+def test_factorised_first_layer_state_dict_unchanged():
+    """Same parameters and keys as the plain MLP: checkpoints written before load unchanged."""
+    dec = OccupancyDecoder(32, [24, 16], norm="layer")
+    keys = [f"mlp.{k}" for k in MLP([32, 24, 16, 3], norm="layer").state_dict()]
+    assert list(dec.state_dict()) == keys
+
+
+@pytest.mark.parametrize("feat_dtype", [torch.float32, torch.bfloat16])
+@pytest.mark.parametrize("chunk", [None, 300])
+def test_factorised_first_layer_under_autocast(feat_dtype, chunk):
+    """CPU bf16 autocast: logits in bf16, F's gradient in F's dtype, close to the formula."""
+    torch.manual_seed(2)
+    dec = OccupancyDecoder(32, [24, 16], chunk_size=chunk)
+    feats, pos, times, beam = _inputs(k=1003, seed=7)
+    feats, pos, times = feats.to(feat_dtype), pos.float(), times.float()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        got, got_grads = _forward_and_grads(dec, dec, feats, pos, times, beam)
+        ref, ref_grads = _forward_and_grads(
+            lambda f, *a: _reference(dec, f, *a), dec, feats, pos, times, beam
+        )
+    assert got.dtype == ref.dtype == torch.bfloat16
+    assert got_grads[0].dtype == feat_dtype
+    # bf16 rounding differs in order (the sum pe + F is now taken after the GEMM): loose bounds
+    torch.testing.assert_close(got.float(), ref.float(), atol=0.1, rtol=0.05)
+    for a, b in zip(got_grads, ref_grads, strict=True):
+        scale = float(b.float().abs().max()) + 1e-6
+        assert float((a.float() - b.float()).abs().max()) < 0.1 * scale

@@ -7,6 +7,7 @@ from typing import Literal
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional
 from torch.utils.checkpoint import checkpoint
 
 from topmos.models.encoding import positional_encoding_4d
@@ -97,7 +98,7 @@ class OccupancyDecoder(nn.Module):
         ``beam_features``: (N, dim) per current-beam (current point) features F.
         ``positions``: (K, 3) sample positions o_k in metres (same frame as the encoder input).
         ``times``: (K,) sample times in scans (the adjacent scan's time index, or 0 for t0).
-        ``beam_index``: (K,) int64 rows of ``beam_features`` owning each sample.
+        ``beam_index``: (K,) int32 or int64 rows of ``beam_features`` owning each sample.
         """
         k = positions.shape[0]
         if positions.ndim != 2 or positions.shape[1] != 3:
@@ -114,29 +115,37 @@ class OccupancyDecoder(nn.Module):
                 f"OccupancyDecoder: beam_features must be (N, {self.dim}), got "
                 f"{tuple(beam_features.shape)}"
             )
+        if beam_index.dtype not in (torch.int32, torch.int64):
+            beam_index = beam_index.long()
+        # Layer 1 by linearity: W1 (pe + F[i]) + b1 = (W1 pe + b1) + (F W1^T)[i]. The F product
+        # runs on the N beams once (not on the ~10x more samples), so backward's grad-input GEMM
+        # for F is N-row and the K x dim gather of F disappears; pe needs no gradient.
+        first = self.mlp.net[0]
+        # (N, hidden[0]) without bias: the bias is added once per sample in _decode. Computed
+        # outside the chunk loop, so checkpointed chunks share it instead of recomputing it.
+        proj = functional.linear(beam_features, first.weight)
         step = self.chunk_size
         if step is None or k <= step:
-            return self._decode(beam_features, positions, times, beam_index)
+            return self._decode(proj, positions, times, beam_index)
         recompute = torch.is_grad_enabled() and (
-            beam_features.requires_grad or any(p.requires_grad for p in self.parameters())
+            proj.requires_grad or any(p.requires_grad for p in self.parameters())
         )
         outs = []
         for s in range(0, k, step):
-            part = (beam_features, positions[s : s + step], times[s : s + step])
-            part += (beam_index[s : s + step],)
+            part = (proj, positions[s : s + step], times[s : s + step], beam_index[s : s + step])
             if recompute:
                 outs.append(checkpoint(self._decode, *part, use_reentrant=False))
             else:
                 outs.append(self._decode(*part))
         return torch.cat(outs)
 
-    def _decode(
-        self, beam_features: Tensor, positions: Tensor, times: Tensor, beam_index: Tensor
-    ) -> Tensor:
+    def _decode(self, proj: Tensor, positions: Tensor, times: Tensor, beam_index: Tensor) -> Tensor:
+        """Logits (k, num_classes) of k samples from ``proj`` = (N, hidden[0]) ``F W1^T``."""
         # positions in at least float32 (the encoding's sines need it; see positional_encoding_4d)
         xyzt = torch.cat([positions, times.to(positions.dtype).unsqueeze(1)], dim=1)
         pe = positional_encoding_4d(xyzt, self.dim, scale_xyz=self.scale_xyz, scale_t=self.scale_t)
-        if beam_index.dtype not in (torch.int32, torch.int64):
-            beam_index = beam_index.long()
-        f = beam_features.index_select(0, beam_index)
-        return self.mlp(pe.to(f.dtype) + f)
+        first = self.mlp.net[0]
+        # pe in the features' dtype as before (under autocast the Linear casts both alike)
+        h = functional.linear(pe.to(proj.dtype), first.weight, first.bias)
+        h = h + proj.index_select(0, beam_index)
+        return self.mlp.net[1:](h)
