@@ -117,13 +117,13 @@ class OccupancyDecoder(nn.Module):
             )
         if beam_index.dtype not in (torch.int32, torch.int64):
             beam_index = beam_index.long()
-        # Layer 1 by linearity: W1 (pe + F[i]) + b1 = (W1 pe + b1) + (F W1^T)[i]. The F product
+        # Layer 1 by linearity: W1 (pe + F[i]) + b1 = (F W1^T + b1)[i] + pe W1^T. The F product
         # runs on the N beams once (not on the ~10x more samples), so backward's grad-input GEMM
-        # for F is N-row and the K x dim gather of F disappears; pe needs no gradient.
+        # for F is N-row and the K x dim gather of F disappears; pe needs no gradient. The bias
+        # goes in the N rows: each sample gathers exactly one of them, so it is added once.
+        # Computed outside the chunk loop, so checkpointed chunks share it (N, hidden[0]).
         first = self.mlp.net[0]
-        # (N, hidden[0]) without bias: the bias is added once per sample in _decode. Computed
-        # outside the chunk loop, so checkpointed chunks share it instead of recomputing it.
-        proj = functional.linear(beam_features, first.weight)
+        proj = functional.linear(beam_features, first.weight, first.bias)
         step = self.chunk_size
         if step is None or k <= step:
             return self._decode(proj, positions, times, beam_index)
@@ -140,12 +140,13 @@ class OccupancyDecoder(nn.Module):
         return torch.cat(outs)
 
     def _decode(self, proj: Tensor, positions: Tensor, times: Tensor, beam_index: Tensor) -> Tensor:
-        """Logits (k, num_classes) of k samples from ``proj`` = (N, hidden[0]) ``F W1^T``."""
+        """Logits (k, num_classes) of k samples from ``proj`` = (N, hidden[0]) ``F W1^T + b1``."""
         # positions in at least float32 (the encoding's sines need it; see positional_encoding_4d)
         xyzt = torch.cat([positions, times.to(positions.dtype).unsqueeze(1)], dim=1)
         pe = positional_encoding_4d(xyzt, self.dim, scale_xyz=self.scale_xyz, scale_t=self.scale_t)
-        first = self.mlp.net[0]
-        # pe in the features' dtype as before (under autocast the Linear casts both alike)
-        h = functional.linear(pe.to(proj.dtype), first.weight, first.bias)
-        h = h + proj.index_select(0, beam_index)
+        # pe and W1 in proj's dtype: F's, or the autocast dtype (what autocast's Linear did)
+        weight = self.mlp.net[0].weight.to(proj.dtype)
+        # accumulate into the gathered rows in place: no third K x hidden[0] buffer (index_select
+        # and addmm keep nothing of that tensor for backward)
+        h = proj.index_select(0, beam_index).addmm_(pe.to(proj.dtype), weight.t())
         return self.mlp.net[1:](h)
