@@ -68,6 +68,9 @@ class OccupancyDecoder(nn.Module):
     once instead of all of them (a TOP batch of 8 nuScenes keyframes has ~8-9 M samples), for one
     extra forward of each chunk in backward. The result equals the unchunked one (the MLP is per
     sample); ``norm="batch"`` mixes samples and cannot be chunked.
+
+    The first Linear is applied by linearity as ``(F W1^T + b1)[i(k)] + f(o_k, t_k) W1^T`` (same
+    parameters, same result): the F product runs on the N beams, not on the K samples.
     """
 
     def __init__(
