@@ -7,6 +7,7 @@ from typing import Literal
 
 import torch
 from torch import Tensor, nn
+from torch.nn import functional
 from torch.utils.checkpoint import checkpoint
 
 from topmos.models.encoding import positional_encoding_4d
@@ -67,6 +68,9 @@ class OccupancyDecoder(nn.Module):
     once instead of all of them (a TOP batch of 8 nuScenes keyframes has ~8-9 M samples), for one
     extra forward of each chunk in backward. The result equals the unchunked one (the MLP is per
     sample); ``norm="batch"`` mixes samples and cannot be chunked.
+
+    The first Linear is applied by linearity as ``(F W1^T + b1)[i(k)] + f(o_k, t_k) W1^T`` (same
+    parameters, same result): the F product runs on the N beams, not on the K samples.
     """
 
     def __init__(
@@ -97,7 +101,7 @@ class OccupancyDecoder(nn.Module):
         ``beam_features``: (N, dim) per current-beam (current point) features F.
         ``positions``: (K, 3) sample positions o_k in metres (same frame as the encoder input).
         ``times``: (K,) sample times in scans (the adjacent scan's time index, or 0 for t0).
-        ``beam_index``: (K,) int64 rows of ``beam_features`` owning each sample.
+        ``beam_index``: (K,) int32 or int64 rows of ``beam_features`` owning each sample.
         """
         k = positions.shape[0]
         if positions.ndim != 2 or positions.shape[1] != 3:
@@ -114,29 +118,38 @@ class OccupancyDecoder(nn.Module):
                 f"OccupancyDecoder: beam_features must be (N, {self.dim}), got "
                 f"{tuple(beam_features.shape)}"
             )
+        if beam_index.dtype not in (torch.int32, torch.int64):
+            beam_index = beam_index.long()
+        # Layer 1 by linearity: W1 (pe + F[i]) + b1 = (F W1^T + b1)[i] + pe W1^T. The F product
+        # runs on the N beams once (not on the ~10x more samples), so backward's grad-input GEMM
+        # for F is N-row and the K x dim gather of F disappears; pe needs no gradient. The bias
+        # goes in the N rows: each sample gathers exactly one of them, so it is added once.
+        # Computed outside the chunk loop, so checkpointed chunks share it (N, hidden[0]).
+        first = self.mlp.net[0]
+        proj = functional.linear(beam_features, first.weight, first.bias)
         step = self.chunk_size
         if step is None or k <= step:
-            return self._decode(beam_features, positions, times, beam_index)
+            return self._decode(proj, positions, times, beam_index)
         recompute = torch.is_grad_enabled() and (
-            beam_features.requires_grad or any(p.requires_grad for p in self.parameters())
+            proj.requires_grad or any(p.requires_grad for p in self.parameters())
         )
         outs = []
         for s in range(0, k, step):
-            part = (beam_features, positions[s : s + step], times[s : s + step])
-            part += (beam_index[s : s + step],)
+            part = (proj, positions[s : s + step], times[s : s + step], beam_index[s : s + step])
             if recompute:
                 outs.append(checkpoint(self._decode, *part, use_reentrant=False))
             else:
                 outs.append(self._decode(*part))
         return torch.cat(outs)
 
-    def _decode(
-        self, beam_features: Tensor, positions: Tensor, times: Tensor, beam_index: Tensor
-    ) -> Tensor:
+    def _decode(self, proj: Tensor, positions: Tensor, times: Tensor, beam_index: Tensor) -> Tensor:
+        """Logits (k, num_classes) of k samples from ``proj`` = (N, hidden[0]) ``F W1^T + b1``."""
         # positions in at least float32 (the encoding's sines need it; see positional_encoding_4d)
         xyzt = torch.cat([positions, times.to(positions.dtype).unsqueeze(1)], dim=1)
         pe = positional_encoding_4d(xyzt, self.dim, scale_xyz=self.scale_xyz, scale_t=self.scale_t)
-        if beam_index.dtype not in (torch.int32, torch.int64):
-            beam_index = beam_index.long()
-        f = beam_features.index_select(0, beam_index)
-        return self.mlp(pe.to(f.dtype) + f)
+        # pe and W1 in proj's dtype: F's, or the autocast dtype (what autocast's Linear did)
+        weight = self.mlp.net[0].weight.to(proj.dtype)
+        # accumulate into the gathered rows in place: no third K x hidden[0] buffer (index_select
+        # and addmm keep nothing of that tensor for backward)
+        h = proj.index_select(0, beam_index).addmm_(pe.to(proj.dtype), weight.t())
+        return self.mlp.net[1:](h)
