@@ -246,11 +246,11 @@ def compare_me(args: argparse.Namespace) -> None:
                         print(f"ME {plan} failed:\n{proc.stderr[-2000:]}", file=sys.stderr)
                     else:
                         runs.append(("ME", float(m.group(1)), float(m.group(2)), load))
-                variants = [(e, e, None, "tuned") for e in engines]
-                if args.system_malloc:
-                    variants += [(f"{e}-sysmalloc", e, None, "system") for e in engines]
+                variants = [(e, e, None, "system") for e in engines]
+                if args.tuned_malloc:
+                    variants += [(f"{e}-tunedmalloc", e, None, "tuned") for e in engines]
                 if args.before_src:
-                    variants += [(f"{e}-before", e, args.before_src, "tuned") for e in engines]
+                    variants += [(f"{e}-before", e, args.before_src, "system") for e in engines]
                 for name, engine, src, alloc in variants:
                     cmd = [sys.executable, __file__, "--single-shared", "--engines", engine]
                     cmd += ["--plans", plan, "--voxels", args.voxels, "--threads", str(threads)]
@@ -317,10 +317,9 @@ def main() -> None:
         help="--compare-me: also run the engines from this src folder (e.g. a checkout of main)",
     )
     ap.add_argument(
-        "--system-malloc",
+        "--tuned-malloc",
         action="store_true",
-        help="--compare-me: also run the engines with glibc's default allocator settings "
-        "(TOPMOS_ALLOCATOR=system; topmos.allocator)",
+        help="--compare-me: also run the engines with TOPMOS_ALLOCATOR=tuned (topmos.allocator)",
     )
     ap.add_argument("--single", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--single-shared", action="store_true", help=argparse.SUPPRESS)
@@ -329,7 +328,7 @@ def main() -> None:
     if args.single or args.single_shared:
         from topmos.allocator import tune_cpu_allocator
 
-        tune_cpu_allocator()  # what the CLI's processes do (TOPMOS_ALLOCATOR=system: off)
+        tune_cpu_allocator()  # what the CLI's processes do (only with TOPMOS_ALLOCATOR=tuned)
     if args.compare_me:
         if args.omp_passive:
             OMP_ENV["OMP_WAIT_POLICY"] = "PASSIVE"

@@ -211,9 +211,9 @@ def main() -> None:
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every method")
     p.add_argument(
         "--allocators",
-        default="tuned",
-        help="tuned (topmos.allocator, what the CLI does), system (glibc defaults) or both: "
-        "tuned,system (before/after in one run)",
+        default="system",
+        help="system (glibc defaults, what the CLI does unless TOPMOS_ALLOCATOR=tuned), tuned "
+        "(topmos.allocator) or both: system,tuned (side by side in one run)",
     )
     p.add_argument("--one", help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)

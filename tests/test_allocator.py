@@ -57,15 +57,16 @@ def _probe(env: dict[str, str]) -> dict[str, int]:
 
 @glibc
 def test_tuned_keeps_large_blocks_in_the_heap() -> None:
-    tuned = _probe({})
+    tuned = _probe({"TOPMOS_ALLOCATOR": "tuned"})
     assert tuned["ok"] is True
     assert tuned["mmapped_held"] < 64 << 20  # served from the heap, not a fresh mmap
     assert tuned["heap_after_free"] >= 64 << 20  # and kept there for the next step
 
 
 @glibc
-def test_system_keeps_glibc_defaults() -> None:
-    system = _probe({"TOPMOS_ALLOCATOR": "system"})
+@pytest.mark.parametrize("env", [{}, {"TOPMOS_ALLOCATOR": "system"}])
+def test_default_and_system_keep_glibc_defaults(env: dict[str, str]) -> None:
+    system = _probe(env)
     assert system["ok"] is False
     assert system["mmapped_held"] >= 64 << 20  # glibc's default: its own mmap, unmapped on free
     assert system["heap_after_free"] < 64 << 20
@@ -73,6 +74,6 @@ def test_system_keeps_glibc_defaults() -> None:
 
 @glibc
 def test_users_malloc_variables_win() -> None:
-    user = _probe({"MALLOC_TRIM_THRESHOLD_": "131072"})
+    user = _probe({"TOPMOS_ALLOCATOR": "tuned", "MALLOC_TRIM_THRESHOLD_": "131072"})
     assert user["ok"] is False
     assert user["mmapped_held"] >= 64 << 20

@@ -4,16 +4,16 @@ PyTorch's CPU tensors come from ``malloc``. glibc serves every block above its m
 (128 KiB, raised dynamically up to 32 MiB) with a fresh ``mmap`` and unmaps it on free, so each
 training step touches all of its large activations (TOP's decoder: 122,880 samples x 256 floats
 = 126 MB per layer at ``cpu-small``) as new pages, and the kernel zero-fills every 4 KiB page
-again. On a virtual machine a page fault costs far more than on bare metal: on the 2-core AMD
-EPYC VM of docs/engines.md the TOP pre-training step went 3.09 -> 2.19 s with the setting below,
-the same losses to the last digit (only where memory comes from changes).
+again. ``TOPMOS_ALLOCATOR=tuned`` makes :func:`tune_cpu_allocator` raise the mmap threshold to
+2 GiB and stop trimming the heap, so a freed activation is reused by the next step instead of
+being returned to the kernel; the process then keeps its high-water mark of heap memory.
 
-:func:`tune_cpu_allocator` raises the mmap threshold to 2 GiB and stops trimming the heap, so a
-freed activation is reused by the next step instead of being returned to the kernel. The cost:
-the process keeps its high-water mark of heap memory (the peak resident set of one step is
-about the same; memory is not given back between steps). ``TOPMOS_ALLOCATOR=system`` keeps
-glibc's defaults (and the ``MALLOC_*_`` environment variables a user set win: they are read at
-process start, this only runs when neither is set). Not glibc (macOS, musl, Windows): no-op.
+It is opt-in because it only pays on a loaded machine. On the 2-core AMD EPYC VM of
+docs/engines.md, back to back, same losses to the last digit: beside another job (load 4) the
+TOP pre-training step went 4.26 -> 2.01 s, but on the idle machine 1.76 -> 2.50 s, and the
+encoder at 2 threads got slower too (n = 1 each). The default (``system``, or unset) keeps
+glibc's behaviour; ``MALLOC_*_`` variables a user set always win (this then does nothing).
+Not glibc (macOS, musl, Windows): no-op.
 """
 
 from __future__ import annotations
@@ -31,7 +31,8 @@ _state: dict[str, bool] = {}
 
 
 def tune_cpu_allocator() -> bool:
-    """Apply the setting once per process; True when it is in effect (module docstring)."""
+    """Apply ``TOPMOS_ALLOCATOR=tuned`` once per process; True when it is in effect (module
+    docstring); False (glibc's defaults) otherwise."""
     if "done" in _state:
         return _state["done"]
     _state["done"] = ok = _apply()
@@ -39,7 +40,7 @@ def tune_cpu_allocator() -> bool:
 
 
 def _apply() -> bool:
-    if os.environ.get("TOPMOS_ALLOCATOR", "tuned").lower() == "system":
+    if os.environ.get("TOPMOS_ALLOCATOR", "system").lower() != "tuned":
         return False
     if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
         return False  # the user's own glibc settings

@@ -20,7 +20,7 @@ def version() -> None:
 def main() -> None:
     from topmos.allocator import tune_cpu_allocator
 
-    tune_cpu_allocator()  # reuse freed activations instead of fresh pages (topmos.allocator)
+    tune_cpu_allocator()  # TOPMOS_ALLOCATOR=tuned: reuse freed activations (topmos.allocator)
     app()
 
 
