@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import os
 import resource
 import statistics
 import subprocess
@@ -33,6 +32,8 @@ import time
 from itertools import product
 from pathlib import Path
 from typing import Any
+
+from allocator_option import allocator_env, parse_allocators
 
 TASKS = ("mos", "semseg")
 
@@ -132,18 +133,6 @@ def prepare(args: argparse.Namespace, tmp: Path) -> Path:
     return root
 
 
-def _allocators(p: argparse.ArgumentParser, text: str) -> list[str]:
-    names = [a.strip() for a in text.split(",") if a.strip()]
-    if not names or set(names) - {"tuned", "system"}:
-        p.error(f"--allocators: expected tuned and/or system, got {text!r}")
-    return names
-
-
-def _env(allocator: str) -> dict[str, str]:
-    """The benchmark process's environment with TOPMOS_ALLOCATOR set (topmos.allocator)."""
-    return {**os.environ, "TOPMOS_ALLOCATOR": allocator}
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--tasks", default=",".join(TASKS))
@@ -173,7 +162,7 @@ def main() -> None:
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()]
     if set(tasks) - set(TASKS):
         p.error(f"unknown tasks {sorted(set(tasks) - set(TASKS))}; choose from {', '.join(TASKS)}")
-    allocators = _allocators(p, args.allocators)
+    allocators = parse_allocators(p, args.allocators)
     rows = []
     with tempfile.TemporaryDirectory(prefix="topmos_bench_ft_") as tmp:
         t0 = time.perf_counter()
@@ -188,7 +177,9 @@ def main() -> None:
                 for threads, alloc in product(args.threads.split(","), allocators):
                     cmd = [sys.executable, __file__, "--one", task, "--engine-one", engine]
                     cmd += ["--threads-one", threads, "--data", str(root), *sys.argv[1:]]
-                    proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(alloc))
+                    proc = subprocess.run(
+                        cmd, capture_output=True, text=True, env=allocator_env(alloc)
+                    )
                     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
                     if proc.returncode != 0 or not line:
                         print(f"{task} {engine} {threads}: FAILED (exit {proc.returncode})")

@@ -32,6 +32,8 @@ import time
 from pathlib import Path
 from typing import Any
 
+from allocator_option import allocator_env, parse_allocators
+
 METHODS = ("top", "also", "occ4d", "uno")
 
 
@@ -179,20 +181,6 @@ def prepare(args: argparse.Namespace, tmp: Path) -> tuple[Path, Path]:
     return root, cache
 
 
-def _allocators(p: argparse.ArgumentParser, text: str) -> list[str]:
-    names = [a.strip() for a in text.split(",") if a.strip()]
-    if not names or set(names) - {"tuned", "system"}:
-        p.error(f"--allocators: expected tuned and/or system, got {text!r}")
-    return names
-
-
-def _env(allocator: str) -> dict[str, str]:
-    """The benchmark process's environment with TOPMOS_ALLOCATOR set (topmos.allocator)."""
-    import os
-
-    return {**os.environ, "TOPMOS_ALLOCATOR": allocator}
-
-
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--methods", default=",".join(METHODS))
@@ -238,10 +226,10 @@ def main() -> None:
         )
         rows = []
         for m in methods:
-            for alloc in _allocators(p, args.allocators):
+            for alloc in parse_allocators(p, args.allocators):
                 cmd = [sys.executable, __file__, "--one", m, "--data", str(root)]
                 cmd += ["--cache", str(cache), *sys.argv[1:]]
-                proc = subprocess.run(cmd, capture_output=True, text=True, env=_env(alloc))
+                proc = subprocess.run(cmd, capture_output=True, text=True, env=allocator_env(alloc))
                 line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
                 if proc.returncode != 0 or not line:
                     print(f"{m}: FAILED (exit {proc.returncode})\n{proc.stderr[-3000:]}")
