@@ -19,6 +19,7 @@ Not glibc (macOS, musl, Windows): no-op.
 from __future__ import annotations
 
 import ctypes
+import functools
 import os
 import platform
 
@@ -27,19 +28,11 @@ M_TRIM_THRESHOLD = -1
 M_MMAP_THRESHOLD = -3
 _LIMIT = 2**31 - 1  # mallopt takes an int: 2 GiB
 
-_state: dict[str, bool] = {}
 
-
+@functools.cache
 def tune_cpu_allocator() -> bool:
     """Apply ``TOPMOS_ALLOCATOR=tuned`` once per process; True when it is in effect (module
     docstring); False (glibc's defaults) otherwise."""
-    if "done" in _state:
-        return _state["done"]
-    _state["done"] = ok = _apply()
-    return ok
-
-
-def _apply() -> bool:
     if os.environ.get("TOPMOS_ALLOCATOR", "system").lower() != "tuned":
         return False
     if any(k in os.environ for k in ("MALLOC_MMAP_THRESHOLD_", "MALLOC_TRIM_THRESHOLD_")):
