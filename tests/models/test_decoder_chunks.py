@@ -62,8 +62,8 @@ def test_chunks_keep_only_their_inputs_for_backward():
             out = dec(feats, pos, times, beam)
         saved[chunk] = sum(sizes)
         out.sum().backward()  # the recomputation in backward works
-    # unchunked: the PE (K x 32) and every hidden layer's input and output stay alive
-    assert saved[None] > 4000 * (32 + 32 + 24 + 16) * 8
+    # unchunked: the PE (K x 32) and every hidden layer's output (24, 16) stay alive
+    assert saved[None] > 4000 * (32 + 24 + 16) * 8
     assert saved[500] < saved[None] / 4
 
 

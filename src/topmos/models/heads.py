@@ -11,6 +11,7 @@ from torch.nn import functional
 from torch.utils.checkpoint import checkpoint
 
 from topmos.models.encoding import positional_encoding_4d
+from topmos.models.fused_mlp import gather_relu_mlp
 
 TOP_DECODER_DIMS = (128, 256, 128, 64, 32, 16, 3)  # the authors' shallow decoder
 OCCUPANCY_CLASSES = ("free", "occupied", "unknown")
@@ -92,6 +93,13 @@ class OccupancyDecoder(nn.Module):
         self.scale_xyz, self.scale_t = scale_xyz, scale_t
         self.chunk_size = chunk_size
         self.mlp = MLP([dim, *hidden, num_classes], norm=norm)
+        # Linear / ReLU only (no norm layers): the CPU path of topmos.models.fused_mlp applies
+        self._plain = all(isinstance(m, nn.Linear | nn.ReLU) for m in self.mlp.net)
+
+    def _layers(self) -> list[tuple[Tensor, Tensor]]:
+        """(weight, bias) of every Linear after the first."""
+        lin = [m for m in self.mlp.net if isinstance(m, nn.Linear)]
+        return [(m.weight, m.bias) for m in lin[1:]]
 
     def forward(
         self, beam_features: Tensor, positions: Tensor, times: Tensor, beam_index: Tensor
@@ -147,6 +155,9 @@ class OccupancyDecoder(nn.Module):
         # positions in at least float32 (the encoding's sines need it; see positional_encoding_4d)
         xyzt = torch.cat([positions, times.to(positions.dtype).unsqueeze(1)], dim=1)
         pe = positional_encoding_4d(xyzt, self.dim, scale_xyz=self.scale_xyz, scale_t=self.scale_t)
+        if self._plain and proj.device.type == "cpu":
+            # the same formula in row blocks, without autograd's full-size gradient tensors
+            return gather_relu_mlp(proj, pe, beam_index, self.mlp.net[0].weight, self._layers())
         # pe and W1 in proj's dtype: F's, or the autocast dtype (what autocast's Linear did)
         weight = self.mlp.net[0].weight.to(proj.dtype)
         # accumulate into the gathered rows in place: no third K x hidden[0] buffer (index_select

@@ -241,12 +241,14 @@ class TOPTask(PretextTask):
             parts.append(("overlap", batch["overlap_conf"]))
         if cfg.use_recon:
             parts.append(("recon", None))
-        for key, conf in parts:
-            dev = features.device
-            xyzt = batch[f"{key}_xyzt"].to(dev, torch.float32)
-            beam = batch[f"{key}_beam"].to(dev)
+        dev = features.device
+        # one decoder call for both sample sets (the MLP is per sample): F W1^T once, not twice
+        xyzt = torch.cat([batch[f"{key}_xyzt"].to(dev, torch.float32) for key, _ in parts])
+        beam = torch.cat([batch[f"{key}_beam"].to(dev) for key, _ in parts])
+        sizes = [len(batch[f"{key}_label"]) for key, _ in parts]
+        all_logits = self.predict(features, xyzt, beam).float().split(sizes)
+        for (key, conf), logits in zip(parts, all_logits, strict=True):
             label = batch[f"{key}_label"].to(dev).long()
-            logits = self.predict(features, xyzt, beam).float()
             weight = self.class_weights.to(logits.device)[label]
             if conf is not None:
                 weight = weight * conf.to(weight.device, weight.dtype)
