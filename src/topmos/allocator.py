@@ -8,11 +8,12 @@ again. ``TOPMOS_ALLOCATOR=tuned`` makes :func:`tune_cpu_allocator` raise the mma
 2 GiB and stop trimming the heap, so a freed activation is reused by the next step instead of
 being returned to the kernel; the process then keeps its high-water mark of heap memory.
 
-It is opt-in because it only pays on a loaded machine. On the 2-core AMD EPYC VM of
-docs/engines.md, back to back, same losses to the last digit: beside another job (load 4) the
-TOP pre-training step went 4.26 -> 2.01 s, but on the idle machine 1.76 -> 2.50 s, and the
-encoder at 2 threads got slower too (n = 1 each). The default (``system``, or unset) keeps
-glibc's behaviour; ``MALLOC_*_`` variables a user set always win (this then does nothing).
+It is opt-in because the evidence is mixed. On the 2-core AMD EPYC VM of docs/engines.md, same
+losses to the last digit: beside another job (load 4) the TOP pre-training step went 4.26 ->
+2.01 s; on the idle machine one run went 1.76 -> 2.50 s, but 5 interleaved rounds later gave a
+median of 1.36 -> 1.24 s, and the encoder at 2 threads got slower (n = 1). The default
+(``system``, or unset) keeps glibc's behaviour; ``MALLOC_*_`` variables a user set always win
+(this then does nothing).
 Not glibc (macOS, musl, Windows): no-op.
 """
 
