@@ -47,7 +47,8 @@ def _grads(fn, proj, pe, beam, w1, layers, seed=2):
     p, w, rest = leaves[0], leaves[1], leaves[2:]
     lay = list(zip(rest[0::2], rest[1::2], strict=True))
     out = fn(p, pe, beam, w, lay)
-    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed), dtype=out.dtype)
+    g = torch.randn(out.shape, generator=torch.Generator().manual_seed(seed), dtype=torch.float64)
+    g = g.to(out.dtype)  # the same upstream gradient whatever the output's dtype
     (out * g).sum().backward()
     return out.detach(), [t.grad for t in leaves]
 
@@ -128,3 +129,31 @@ def test_the_default_decoder_takes_this_path_on_cpu_and_layer_norm_does_not():
     assert type(plain(feats, pos, times, beam).grad_fn).__name__ == "GatherReluMLPBackward"
     normed = OccupancyDecoder(16, [8, 4], norm="layer").double()
     assert type(normed(feats, pos, times, beam).grad_fn).__name__ != "GatherReluMLPBackward"
+
+
+@pytest.mark.parametrize("dtype", [torch.bfloat16, torch.float16])
+def test_half_precision_sums_blocks_in_float32(dtype):
+    """Many small blocks in a half type: the block sums are taken in float32 (as one long product
+    accumulates internally), so every gradient is as close to float64 as autograd's own in that
+    dtype (summed in the half type, the last layers' were 5-8x further off)."""
+    proj, pe, beam = _inputs(40, 20000)
+    w1, layers = _params()
+    _, ref = _grads(_plain, proj, pe, beam, w1, layers)
+
+    def half(t):
+        return t.to(dtype)
+
+    def plain(p, e, b, w, lay):
+        return _plain(half(p), half(e), b, half(w), [(half(x), half(y)) for x, y in lay])
+
+    def fused(p, e, b, w, lay):
+        cast = [half(t) for pair in lay for t in pair]
+        return GatherReluMLP.apply(half(p), half(e), b, half(w), 25, *cast)
+
+    _, g_plain = _grads(plain, proj, pe, beam, w1, layers)
+    _, g_fused = _grads(fused, proj, pe, beam, w1, layers)
+    for f, a, r in zip(g_fused, g_plain, ref, strict=True):
+        assert f.dtype == torch.float64  # through the cast back to the parameters' dtype
+        assert torch.isfinite(f).all()
+        err_fused, err_plain = float((f - r).norm() / r.norm()), float((a - r).norm() / r.norm())
+        assert err_fused <= 1.25 * err_plain + 1e-3

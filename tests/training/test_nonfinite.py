@@ -127,6 +127,9 @@ class _Watch(L.Callback):
         )
 
 
+SCALE = 2.0**8  # GradScaler's start scale in the AMP case
+
+
 @pytest.mark.parametrize("amp", [False, True], ids=["32-true", "16-mixed+GradScaler"])
 def test_lightning_run_skips_the_non_finite_step_and_continues(tiny_dataset, amp):
     """Also through AMP's grad scaler (CPU fp16 autocast stands in for CUDA's ``16-mixed``)."""
@@ -134,6 +137,7 @@ def test_lightning_run_skips_the_non_finite_step_and_continues(tiny_dataset, amp
 
     root, cache = tiny_dataset
     cfg = build("pretrain", "cpu-small", overrides=[*TINY, "train.epochs=1"])
+    torch.manual_seed(0)  # the initial weights: not whatever the tests before left in the RNG
     module = PretrainModule(cfg)
     loss_fn, calls = module.task.loss, []
 
@@ -156,7 +160,9 @@ def test_lightning_run_skips_the_non_finite_step_and_continues(tiny_dataset, amp
         num_sanity_val_steps=0,
         limit_val_batches=0,
         use_distributed_sampler=False,
-        plugins=[MixedPrecision("16-mixed", "cpu", scaler=torch.amp.GradScaler("cpu"))]
+        # a start scale at which a real fp16 step does not overflow (at the default 2^16 some
+        # initial weights overflow a bias gradient in step 1, which the scaler then skips too)
+        plugins=[MixedPrecision("16-mixed", "cpu", scaler=torch.amp.GradScaler("cpu", SCALE))]
         if amp
         else None,
     )
@@ -168,7 +174,7 @@ def test_lightning_run_skips_the_non_finite_step_and_continues(tiny_dataset, amp
     assert trainer.callback_metrics["train/nonfinite_steps"].item() == 1.0
     assert torch.isfinite(trainer.callback_metrics["train/loss_epoch"])
     if amp:  # no back-off: the skipped step fed the scaler no infinite gradients
-        assert trainer.precision_plugin.scaler.get_scale() == 2.0**16
+        assert trainer.precision_plugin.scaler.get_scale() == SCALE
 
 
 @pytest.mark.slow

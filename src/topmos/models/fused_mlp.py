@@ -8,7 +8,9 @@ in cache, and backward needs only one block-sized gradient buffer per width inst
 autograd's full (K, width) gradient and mask-product tensors (TOP's ``cpu-small`` batch: K =
 122,880 samples, 126 MB per 256-wide tensor, each of which the kernel would map and zero-fill
 anew). Weight gradients are accumulated block by block (a different summation order than one
-K-long product: equal within float rounding).
+K-long product: equal within float rounding); in float32 when the decoder runs in float16 or
+bfloat16 (autocast), so that the sum over many blocks neither loses precision nor overflows
+where one K-long product would not.
 """
 
 from __future__ import annotations
@@ -64,12 +66,15 @@ class GatherReluMLP(torch.autograd.Function):
         need_b = [need[6 + 2 * i] for i in range(n)]
         g_out = g_out.contiguous()
         k, rows = pe.shape[0], ctx.rows
-        g_proj = pe.new_zeros(ctx.n_proj, w1.shape[0]) if need[0] else None
-        g_w1 = torch.zeros_like(w1) if need[3] else None
-        g_w = [torch.zeros_like(w) if nw else None for w, nw in zip(weights, need_w, strict=True)]
-        g_b = [
-            w.new_zeros(w.shape[0]) if nb else None for w, nb in zip(weights, need_b, strict=True)
-        ]
+        acc = torch.float32 if pe.dtype in (torch.float16, torch.bfloat16) else pe.dtype
+
+        def zeros(*shape: int) -> Tensor:
+            return pe.new_zeros(shape, dtype=acc)
+
+        g_proj = zeros(ctx.n_proj, w1.shape[0]) if need[0] else None
+        g_w1 = zeros(*w1.shape) if need[3] else None
+        g_w = [zeros(*w.shape) if nw else None for w, nw in zip(weights, need_w, strict=True)]
+        g_b = [zeros(w.shape[0]) if nb else None for w, nb in zip(weights, need_b, strict=True)]
         down = g_proj is not None or g_w1 is not None  # gradients below the last layer needed
         bufs = [pe.new_empty(min(rows, k), a.shape[1]) for a in acts]
         for r0 in range(0, k, rows):
@@ -78,7 +83,7 @@ class GatherReluMLP(torch.autograd.Function):
             for i in range(n - 1, -1, -1):
                 a_in = acts[i][r0:r1]
                 if g_w[i] is not None:
-                    g_w[i].addmm_(g.t(), a_in)
+                    _accumulate(g_w[i], g.t(), a_in)
                 if g_b[i] is not None:
                     g_b[i].add_(g.sum(0))
                 if i == 0 and not down:
@@ -88,13 +93,25 @@ class GatherReluMLP(torch.autograd.Function):
                 torch.ops.aten.threshold_backward.grad_input(g, a_in, 0, grad_input=g)
             else:
                 if g_w1 is not None:
-                    g_w1.addmm_(g.t(), pe[r0:r1])
+                    _accumulate(g_w1, g.t(), pe[r0:r1])
                 if g_proj is not None:
-                    g_proj.index_add_(0, beam[r0:r1], g)
+                    g_proj.index_add_(0, beam[r0:r1], g.to(acc))
         grads: list[Tensor | None] = []
-        for gw, gb in zip(g_w, g_b, strict=True):
-            grads += [gw, gb]
-        return (g_proj, None, None, g_w1, None, *grads)
+        for w, gw, gb in zip(weights, g_w, g_b, strict=True):
+            grads += [_cast(gw, w.dtype), _cast(gb, w.dtype)]
+        return (_cast(g_proj, pe.dtype), None, None, _cast(g_w1, w1.dtype), None, *grads)
+
+
+def _accumulate(total: Tensor, a: Tensor, b: Tensor) -> None:
+    """``total += a @ b``; ``total`` may be float32 while ``a``, ``b`` are half types."""
+    if total.dtype == a.dtype:
+        total.addmm_(a, b)
+    else:
+        total.add_(torch.mm(a, b))
+
+
+def _cast(t: Tensor | None, dtype: torch.dtype) -> Tensor | None:
+    return None if t is None else t.to(dtype)
 
 
 def gather_relu_mlp(
