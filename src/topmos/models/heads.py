@@ -71,7 +71,8 @@ class OccupancyDecoder(nn.Module):
     sample); ``norm="batch"`` mixes samples and cannot be chunked.
 
     The first Linear is applied by linearity as ``(F W1^T + b1)[i(k)] + f(o_k, t_k) W1^T`` (same
-    parameters, same result): the F product runs on the N beams, not on the K samples.
+    parameters, same result): the F product runs on the N beams, not on the K samples. On CPU
+    without norm layers the MLP runs in row blocks (:mod:`topmos.models.fused_mlp`).
     """
 
     def __init__(
