@@ -53,6 +53,16 @@ def _grads(fn, proj, pe, beam, w1, layers, seed=2):
     return out.detach(), [t.grad for t in leaves]
 
 
+def _matches_plain(fn, proj, pe, beam, w1, layers):
+    """``fn``'s output and every gradient equal the plain formula's (float64, 1e-12)."""
+    out_ref, g_ref = _grads(_plain, proj, pe, beam, w1, layers)
+    out, grads = _grads(fn, proj, pe, beam, w1, layers)
+    torch.testing.assert_close(out, out_ref, atol=1e-12, rtol=1e-12)
+    for a, b in zip(grads, g_ref, strict=True):
+        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+    return out
+
+
 @pytest.mark.parametrize("rows", [1, 7, 100, 101, 5000])
 @pytest.mark.parametrize("index_dtype", [torch.int32, torch.int64])
 def test_blocks_equal_the_plain_formula_forward_and_every_gradient(rows, index_dtype):
@@ -63,12 +73,8 @@ def test_blocks_equal_the_plain_formula_forward_and_every_gradient(rows, index_d
         wb = [t for pair in lay for t in pair]
         return GatherReluMLP.apply(p, e, b, w, rows, *wb)
 
-    out_ref, g_ref = _grads(_plain, proj, pe, beam, w1, layers)
-    out, grads = _grads(fused, proj, pe, beam, w1, layers)
+    out = _matches_plain(fused, proj, pe, beam, w1, layers)
     assert out.shape == (101, WIDTHS[-1])
-    torch.testing.assert_close(out, out_ref, atol=1e-12, rtol=1e-12)
-    for a, b in zip(grads, g_ref, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
 
 
 def test_relu_masks_hold_with_many_dead_units():
@@ -76,11 +82,7 @@ def test_relu_masks_hold_with_many_dead_units():
     proj, pe, beam = _inputs(20, 64)
     w1, layers = _params()
     layers[0] = (layers[0][0], layers[0][1] - 1.5)
-    out_ref, g_ref = _grads(_plain, proj, pe, beam, w1, layers)
-    out, grads = _grads(gather_relu_mlp, proj, pe, beam, w1, layers)
-    torch.testing.assert_close(out, out_ref, atol=1e-12, rtol=1e-12)
-    for a, b in zip(grads, g_ref, strict=True):
-        torch.testing.assert_close(a, b, atol=1e-12, rtol=1e-12)
+    _matches_plain(gather_relu_mlp, proj, pe, beam, w1, layers)
 
 
 def test_no_samples_gives_empty_logits_and_zero_gradients():
