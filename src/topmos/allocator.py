@@ -11,7 +11,7 @@ being returned to the kernel; the process then keeps its high-water mark of heap
 It is opt-in because the evidence is mixed. On the 2-core AMD EPYC VM of docs/engines.md, same
 losses to the last digit: beside another job (load 4) the TOP pre-training step went 4.26 ->
 2.01 s; on the idle machine one run went 1.76 -> 2.50 s, but 5 interleaved rounds later gave a
-median of 1.36 -> 1.24 s, and the encoder at 2 threads got slower (n = 1). The default
+median of 1.36 -> 1.24 s, and the encoder was slower with it in 4 of 6 idle runs. The default
 (``system``, or unset) keeps glibc's behaviour; ``MALLOC_*_`` variables a user set always win
 (this then does nothing).
 Not glibc (macOS, musl, Windows): no-op.

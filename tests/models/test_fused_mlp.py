@@ -159,3 +159,14 @@ def test_half_precision_sums_blocks_in_float32(dtype):
         assert torch.isfinite(f).all()
         err_fused, err_plain = float((f - r).norm() / r.norm()), float((a - r).norm() / r.norm())
         assert err_fused <= 1.25 * err_plain + 1e-3
+
+
+def test_a_decoder_without_hidden_layers_keeps_the_plain_path_and_has_no_relu():
+    """Linear(dim, 3) alone: logits = F W1^T + b1 + pe W1^T, never clipped at zero."""
+    feats = torch.randn(6, 16, dtype=torch.float64)
+    pos, times = torch.randn(30, 3, dtype=torch.float64), torch.zeros(30, dtype=torch.float64)
+    beam = torch.randint(0, 6, (30,))
+    dec = OccupancyDecoder(16, []).double()
+    out = dec(feats, pos, times, beam)
+    assert type(out.grad_fn).__name__ != "GatherReluMLPBackward"
+    assert (out < 0).any()

@@ -94,8 +94,11 @@ class OccupancyDecoder(nn.Module):
         self.scale_xyz, self.scale_t = scale_xyz, scale_t
         self.chunk_size = chunk_size
         self.mlp = MLP([dim, *hidden, num_classes], norm=norm)
-        # Linear / ReLU only (no norm layers): the CPU path of topmos.models.fused_mlp applies
-        self._plain = all(isinstance(m, nn.Linear | nn.ReLU) for m in self.mlp.net)
+        # Linear / ReLU only (no norm layers), at least one hidden layer: the CPU path of
+        # topmos.models.fused_mlp applies (it puts a ReLU after the first Linear)
+        self._plain = len(self.mlp.dims) > 2 and all(
+            isinstance(m, nn.Linear | nn.ReLU) for m in self.mlp.net
+        )
 
     def _layers(self) -> list[tuple[Tensor, Tensor]]:
         """(weight, bias) of every Linear after the first."""
