@@ -118,3 +118,26 @@ def test_forward_voxels_rows_equals_gathering_all_rows():
         full = m.forward_voxels(vox)
         part = m.forward_voxels(vox, rows)
     torch.testing.assert_close(part, full[rows], atol=1e-12, rtol=1e-12)
+
+
+def test_final_layer_is_the_linear_formula_with_its_gradients():
+    """forward_voxels applies ``final`` as addmm(b, x, W^T): nn.Linear's output and gradients."""
+    torch.manual_seed(0)
+    m = SparseUNet4D(EncoderConfig(engine="torch", plan="tiny")).double()
+    pts, t, b = _window(800)
+    vox = m.voxelize(pts.double(), t, b)
+    runs = []
+    for through_module in (False, True):
+        m.zero_grad(set_to_none=True)
+        if through_module:  # nn.Linear itself on the last block's features
+            out = m.final(m.forward_voxels(vox, final=False))
+        else:
+            out = m.forward_voxels(vox)
+        g = torch.linspace(-1, 1, out.numel(), dtype=out.dtype).view_as(out)
+        (out * g).sum().backward()
+        runs.append((out.detach(), {n: p.grad.clone() for n, p in m.named_parameters()}))
+    (out_a, grads_a), (out_b, grads_b) = runs
+    torch.testing.assert_close(out_a, out_b, rtol=1e-12, atol=1e-12)
+    assert grads_a.keys() == grads_b.keys()
+    for name in grads_a:
+        torch.testing.assert_close(grads_a[name], grads_b[name], rtol=1e-10, atol=1e-12)

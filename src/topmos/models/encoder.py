@@ -166,7 +166,12 @@ class SparseUNet4D(nn.Module):
             x = up(x)
             x = block(E.sparse_cat(x, skips[LEVELS - 1 - j]))
         feats = x.features if rows is None else x.features.index_select(0, rows)
-        return self.final(feats) if final else feats
+        if not final:
+            return feats
+        # nn.Linear's own formula as addmm(b, x, W^T): its backward then forms the weight
+        # gradient as (x^T g)^T, (p7 x V)(V x d), not g^T x, (d x V)(V x p7), which MKL ran 11x
+        # slower for p7 = 8 (about 100 against 9 ms at 107k voxels, docs/engines.md)
+        return torch.addmm(self.final.bias, feats, self.final.weight.t())
 
     # -- point level -------------------------------------------------------------------------
     def forward(self, points: Tensor, time_index: Tensor, batch_index: Tensor) -> Tensor:
