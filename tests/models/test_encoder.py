@@ -139,5 +139,6 @@ def test_final_layer_is_the_linear_formula_with_its_gradients():
     (out_a, grads_a), (out_b, grads_b) = runs
     torch.testing.assert_close(out_a, out_b, rtol=1e-12, atol=1e-12)
     assert grads_a.keys() == grads_b.keys()
-    for name in grads_a:
-        torch.testing.assert_close(grads_a[name], grads_b[name], rtol=1e-10, atol=1e-12)
+    for name in grads_a:  # float64 rounding of a different summation order, per tensor
+        a, b = grads_a[name], grads_b[name]
+        assert float((a - b).norm()) <= 1e-10 * float(b.norm()), name

@@ -168,10 +168,10 @@ class SparseUNet4D(nn.Module):
         feats = x.features if rows is None else x.features.index_select(0, rows)
         if not final:
             return feats
-        # nn.Linear's own formula as addmm(b, x, W^T): its backward then forms the weight
-        # gradient as (x^T g)^T, (p7 x V)(V x d), not g^T x, (d x V)(V x p7), which MKL ran 11x
-        # slower for p7 = 8 (about 100 against 9 ms at 107k voxels, docs/engines.md)
-        return torch.addmm(self.final.bias, feats, self.final.weight.t())
+        # nn.Linear's formula with W^T as a row-major copy (d x p7 floats): autograd then forms
+        # the weight gradient as x^T g, (p7 x V)(V x d), instead of g^T x, (d x V)(V x p7), which
+        # MKL ran 11-14x slower for p7 = 8 (112-139 against 8 ms at 107k voxels, docs/engines.md)
+        return torch.addmm(self.final.bias, feats, self.final.weight.t().contiguous())
 
     # -- point level -------------------------------------------------------------------------
     def forward(self, points: Tensor, time_index: Tensor, batch_index: Tensor) -> Tensor:
