@@ -33,7 +33,12 @@ from itertools import product
 from pathlib import Path
 from typing import Any
 
-from allocator_option import allocator_env, parse_allocators
+from allocator_option import (
+    add_allocators_argument,
+    allocator_env,
+    applied_allocator,
+    parse_allocators,
+)
 
 TASKS = ("mos", "semseg")
 
@@ -42,9 +47,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     """Benchmark one (task, engine, threads) in this process; returns the figures."""
     import torch
 
-    from topmos.allocator import tune_cpu_allocator
-
-    allocator = "tuned" if tune_cpu_allocator() else "system"
+    allocator = applied_allocator()
     torch.set_num_threads(args.threads_one)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     from topmos.config import build
@@ -145,12 +148,7 @@ def main() -> None:
     p.add_argument("--iters", type=int, default=3)
     p.add_argument("--device", default="cpu")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every run")
-    p.add_argument(
-        "--allocators",
-        default="system",
-        help="system (glibc defaults, what the CLI does unless TOPMOS_ALLOCATOR=tuned), tuned "
-        "(topmos.allocator) or both: system,tuned (side by side in one run)",
-    )
+    add_allocators_argument(p)
     p.add_argument("--one", help=argparse.SUPPRESS)
     p.add_argument("--engine-one", help=argparse.SUPPRESS)
     p.add_argument("--threads-one", type=int, help=argparse.SUPPRESS)

@@ -32,7 +32,12 @@ import time
 from pathlib import Path
 from typing import Any
 
-from allocator_option import allocator_env, parse_allocators
+from allocator_option import (
+    add_allocators_argument,
+    allocator_env,
+    applied_allocator,
+    parse_allocators,
+)
 
 METHODS = ("top", "also", "occ4d", "uno")
 
@@ -53,9 +58,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     """Benchmark ``args.one`` in this process; returns the figures."""
     import torch
 
-    from topmos.allocator import tune_cpu_allocator
-
-    allocator = "tuned" if tune_cpu_allocator() else "system"
+    allocator = applied_allocator()
     torch.set_num_threads(args.threads)
     rss0 = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
     from topmos.config import build
@@ -197,12 +200,7 @@ def main() -> None:
     p.add_argument("--n-input", type=int, default=2)
     p.add_argument("--n-adjacent", type=int, default=2, help="past and future adjacent scans")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every method")
-    p.add_argument(
-        "--allocators",
-        default="system",
-        help="system (glibc defaults, what the CLI does unless TOPMOS_ALLOCATOR=tuned), tuned "
-        "(topmos.allocator) or both: system,tuned (side by side in one run)",
-    )
+    add_allocators_argument(p)
     p.add_argument("--one", help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)
     p.add_argument("--cache", help=argparse.SUPPRESS)
@@ -215,6 +213,7 @@ def main() -> None:
     unknown = set(methods) - set(METHODS)
     if unknown:
         p.error(f"unknown methods {sorted(unknown)}; choose from {', '.join(METHODS)}")
+    allocators = parse_allocators(p, args.allocators)  # a bad value fails before the data is built
     with tempfile.TemporaryDirectory(prefix="topmos_bench_") as tmp:
         t0 = time.perf_counter()
         root, cache = prepare(args, Path(tmp))
@@ -226,7 +225,7 @@ def main() -> None:
         )
         rows = []
         for m in methods:
-            for alloc in parse_allocators(p, args.allocators):
+            for alloc in allocators:
                 cmd = [sys.executable, __file__, "--one", m, "--data", str(root)]
                 cmd += ["--cache", str(cache), *sys.argv[1:]]
                 proc = subprocess.run(cmd, capture_output=True, text=True, env=allocator_env(alloc))
