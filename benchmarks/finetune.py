@@ -17,6 +17,7 @@ median inference time of one sample (no gradient); data loading is excluded.
     python benchmarks/finetune.py                          # tiny plan, CPU, both tasks
     python benchmarks/finetune.py --plan paper --device cuda --engines spconv --threads 4
     python benchmarks/finetune.py --tasks semseg
+    python benchmarks/finetune.py --tasks mos --engines torch --threads 1 --precisions 32-true,bf16-mixed
 """
 
 from __future__ import annotations
@@ -39,6 +40,7 @@ from allocator_option import (
     applied_allocator,
     parse_allocators,
 )
+from precision_option import add_precisions_argument, forward_context, parse_precisions
 
 TASKS = ("mos", "semseg")
 
@@ -82,7 +84,8 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
     for i in range(args.iters + 1):
         sync()
         t = time.perf_counter()
-        loss = loss_fn(module(batch), batch["targets"])
+        with forward_context(args.precision_one, dev.type):
+            loss = loss_fn(module(batch), batch["targets"])
         opt.zero_grad(set_to_none=True)
         loss.backward()
         opt.step()
@@ -95,13 +98,15 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
         for i in range(args.iters + 1):
             sync()
             t = time.perf_counter()
-            module(one)
+            with forward_context(args.precision_one, dev.type):
+                module(one)
             sync()
             if i:
                 infer.append(time.perf_counter() - t)
     head = module.net.head
     out = {
         "allocator": allocator,
+        "precision": args.precision_one,
         "task": task,
         "engine": module.net.encoder.engine,
         "threads": args.threads_one,
@@ -149,7 +154,9 @@ def main() -> None:
     p.add_argument("--device", default="cpu")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every run")
     add_allocators_argument(p)
+    add_precisions_argument(p)
     p.add_argument("--one", help=argparse.SUPPRESS)
+    p.add_argument("--precision-one", default="32-true", help=argparse.SUPPRESS)
     p.add_argument("--engine-one", help=argparse.SUPPRESS)
     p.add_argument("--threads-one", type=int, help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)
@@ -161,6 +168,7 @@ def main() -> None:
     if set(tasks) - set(TASKS):
         p.error(f"unknown tasks {sorted(set(tasks) - set(TASKS))}; choose from {', '.join(TASKS)}")
     allocators = parse_allocators(p, args.allocators)
+    precisions = parse_precisions(p, args.precisions)
     rows = []
     with tempfile.TemporaryDirectory(prefix="topmos_bench_ft_") as tmp:
         t0 = time.perf_counter()
@@ -172,27 +180,30 @@ def main() -> None:
         )
         for task in tasks:
             for engine in args.engines.split(","):
-                for threads, alloc in product(args.threads.split(","), allocators):
+                for threads, alloc, prec in product(
+                    args.threads.split(","), allocators, precisions
+                ):
                     cmd = [sys.executable, __file__, "--one", task, "--engine-one", engine]
-                    cmd += ["--threads-one", threads, "--data", str(root), *sys.argv[1:]]
+                    cmd += ["--threads-one", threads, "--data", str(root)]
+                    cmd += ["--precision-one", prec, *sys.argv[1:]]
                     proc = subprocess.run(
                         cmd, capture_output=True, text=True, env=allocator_env(alloc)
                     )
                     line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
                     if proc.returncode != 0 or not line:
-                        print(f"{task} {engine} {threads}: FAILED (exit {proc.returncode})")
+                        print(f"{task} {engine} {threads} {prec}: FAILED (exit {proc.returncode})")
                         print(proc.stderr[-3000:])
                         continue
                     rows.append(json.loads(line[-1][len("RESULT ") :]))
     mem = "peak MB (growth)" if args.device == "cpu" else "peak CUDA MB"
     print(
-        f"{'task':<7} {'engine':<7} {'malloc':<6} {'threads':>7} {'points':>7} {'head k':>7} {'step s':>8} "
+        f"{'task':<7} {'engine':<7} {'malloc':<6} {'precision':<10} {'threads':>7} {'points':>7} {'head k':>7} {'step s':>8} "
         f"{'infer smp/s':>11} {mem:>17}"
     )
     for r in rows:
         m = f"{r['peak_MB']:.0f}" + (f" ({r['growth_MB']:.0f})" if "growth_MB" in r else "")
         print(
-            f"{r['task']:<7} {r['engine']:<7} {r['allocator']:<6} {r['threads']:>7} {r['points']:>7} "
+            f"{r['task']:<7} {r['engine']:<7} {r['allocator']:<6} {r['precision']:<10} {r['threads']:>7} {r['points']:>7} "
             f"{r['head_params_k']:>7.1f} {r['step_s']:>8.3f} {r['samples_per_s']:>11.2f} {m:>17}"
         )
 

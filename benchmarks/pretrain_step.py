@@ -17,6 +17,7 @@ and backward on fixed encoder features (the encoder's cost is common to all meth
     python benchmarks/pretrain_step.py                       # CPU, cpu-small profile, batch 2
     python benchmarks/pretrain_step.py --device cuda --profile paper --batch 2
     python benchmarks/pretrain_step.py --methods occ4d --set pretext.cell=0.1   # 4DOcc at 0.1 m
+    python benchmarks/pretrain_step.py --methods top --threads 1 --precisions 32-true,bf16-mixed
 """
 
 from __future__ import annotations
@@ -29,6 +30,7 @@ import subprocess
 import sys
 import tempfile
 import time
+from itertools import product
 from pathlib import Path
 from typing import Any
 
@@ -38,6 +40,7 @@ from allocator_option import (
     applied_allocator,
     parse_allocators,
 )
+from precision_option import add_precisions_argument, forward_context, parse_precisions
 
 METHODS = ("top", "also", "occ4d", "uno")
 
@@ -88,7 +91,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t = time.perf_counter()
-        with torch.autocast(dev.type, enabled=args.amp and dev.type == "cuda"):
+        with forward_context(args.precision_one, dev.type):
             loss, _ = module(batch)
         opt.zero_grad(set_to_none=True)
         loss.backward()
@@ -111,7 +114,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
         if dev.type == "cuda":
             torch.cuda.synchronize(dev)
         t = time.perf_counter()
-        with torch.autocast(dev.type, enabled=args.amp and dev.type == "cuda"):
+        with forward_context(args.precision_one, dev.type):
             tl, _ = module.task.loss(f, batch["targets"])
         tl.backward()
         if dev.type == "cuda":
@@ -120,6 +123,7 @@ def run_one(args: argparse.Namespace) -> dict[str, Any]:
             task_times.append(time.perf_counter() - t)
     out = {
         "allocator": allocator,
+        "precision": args.precision_one,
         "method": method,
         "batch": n,
         "points": int(batch["points"].shape[0]),
@@ -192,7 +196,7 @@ def main() -> None:
     p.add_argument("--steps", type=int, default=3)
     p.add_argument("--device", default="cpu")
     p.add_argument("--engine", default="auto", choices=("auto", "spconv", "torch"))
-    p.add_argument("--amp", action="store_true", help="autocast fp16 on CUDA")
+    p.add_argument("--amp", action="store_true", help="shorthand for --precisions 16-mixed")
     p.add_argument("--threads", type=int, default=2)
     p.add_argument("--preset", default="nuscenes-small")
     p.add_argument("--keyframes", type=int, default=8)
@@ -201,7 +205,9 @@ def main() -> None:
     p.add_argument("--n-adjacent", type=int, default=2, help="past and future adjacent scans")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every method")
     add_allocators_argument(p)
+    add_precisions_argument(p)
     p.add_argument("--one", help=argparse.SUPPRESS)
+    p.add_argument("--precision-one", default="32-true", help=argparse.SUPPRESS)
     p.add_argument("--data", help=argparse.SUPPRESS)
     p.add_argument("--cache", help=argparse.SUPPRESS)
     args = p.parse_args()
@@ -214,6 +220,7 @@ def main() -> None:
     if unknown:
         p.error(f"unknown methods {sorted(unknown)}; choose from {', '.join(METHODS)}")
     allocators = parse_allocators(p, args.allocators)  # a bad value fails before the data is built
+    precisions = ["16-mixed"] if args.amp else parse_precisions(p, args.precisions)
     with tempfile.TemporaryDirectory(prefix="topmos_bench_") as tmp:
         t0 = time.perf_counter()
         root, cache = prepare(args, Path(tmp))
@@ -225,9 +232,9 @@ def main() -> None:
         )
         rows = []
         for m in methods:
-            for alloc in allocators:
+            for alloc, prec in product(allocators, precisions):
                 cmd = [sys.executable, __file__, "--one", m, "--data", str(root)]
-                cmd += ["--cache", str(cache), *sys.argv[1:]]
+                cmd += ["--cache", str(cache), "--precision-one", prec, *sys.argv[1:]]
                 proc = subprocess.run(cmd, capture_output=True, text=True, env=allocator_env(alloc))
                 line = [x for x in proc.stdout.splitlines() if x.startswith("RESULT ")]
                 if proc.returncode != 0 or not line:
@@ -236,13 +243,13 @@ def main() -> None:
                 rows.append(json.loads(line[-1][len("RESULT ") :]))
     mem = "peak MB (growth)" if args.device == "cpu" else "peak CUDA MB"
     print(
-        f"{'method':<7} {'malloc':<6} {'points':>7} {'params M':>9} {'decoder M':>9} {'data s/smp':>10} "
+        f"{'method':<7} {'malloc':<6} {'precision':<10} {'points':>7} {'params M':>9} {'decoder M':>9} {'data s/smp':>10} "
         f"{'step s':>8} {'task s':>8} {mem:>17} {'loss first->last':>18}"
     )
     for r in rows:
         m = f"{r['peak_MB']:.0f}" + (f" ({r['growth_MB']:.0f})" if "growth_MB" in r else "")
         print(
-            f"{r['method']:<7} {r['allocator']:<6} {r['points']:>7} {r['params_M']:>9.3f} {r['decoder_params_M']:>9.3f} "
+            f"{r['method']:<7} {r['allocator']:<6} {r['precision']:<10} {r['points']:>7} {r['params_M']:>9.3f} {r['decoder_params_M']:>9.3f} "
             f"{r['data_s_per_sample']:>10.3f} {r['step_s']:>8.3f} {r['task_s']:>8.3f} {m:>17} "
             f"{r['loss_first']:>8.4f}->{r['loss_last']:.4f}"
         )

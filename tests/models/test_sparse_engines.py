@@ -9,6 +9,7 @@ import torch
 
 from tests.helpers.sparse_sites import random_sites
 from topmos.models import engine as E
+from topmos.models import sparse_torch
 from topmos.models.spconv_compat import SPCONV_AVAILABLE
 
 needs_spconv = pytest.mark.skipif(not SPCONV_AVAILABLE, reason="spconv not installed")
@@ -150,7 +151,9 @@ def test_torch_down_matches_dict_reference():
         torch.testing.assert_close(feat, ref[tuple(row)], atol=1e-12, rtol=1e-12)
 
 
-def test_torch_engine_autocast_runs_in_lower_precision():
+def test_torch_engine_autocast_runs_in_lower_precision(monkeypatch):
+    """On an autocast device (CUDA; CPU stands in here) the conv casts to the autocast dtype."""
+    monkeypatch.setattr(sparse_torch, "AUTOCAST_DEVICES", ("cuda", "cpu"))
     idx = random_sites(300, SHAPE)
     m = E.SubMConv4d(3, 4, 3, indice_key="a", engine="torch")
     f = torch.randn(idx.shape[0], 3, requires_grad=True)
@@ -160,6 +163,20 @@ def test_torch_engine_autocast_runs_in_lower_precision():
     out.float().sum().backward()
     assert f.grad is not None and f.grad.dtype == torch.float32
     assert m.weight.grad is not None and m.weight.grad.dtype == torch.float32
+
+
+@pytest.mark.parametrize("feat_dtype", [torch.float32, torch.bfloat16])
+def test_cpu_autocast_keeps_the_conv_in_float32(feat_dtype):
+    """CPU autocast leaves sparse convs in float32: the same numbers as without autocast."""
+    idx = random_sites(300, SHAPE)
+    torch.manual_seed(0)
+    m = E.SubMConv4d(3, 4, 3, indice_key="a", engine="torch")
+    f = torch.randn(idx.shape[0], 3).to(feat_dtype)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = m(E.make_sparse_tensor(f, idx, SHAPE, 2, "torch")).features
+    ref = m(E.make_sparse_tensor(f.float(), idx, SHAPE, 2, "torch")).features
+    assert out.dtype == torch.float32
+    assert torch.equal(out, ref)
 
 
 def test_engine_errors():

@@ -397,13 +397,23 @@ class SparseConvFunction(torch.autograd.Function):
         return gx, gw, None
 
 
+# Devices whose sparse convs follow autocast into its lower precision. On CPU they stay float32:
+# under bf16 autocast the paper plan's encoder ran 1.3x slower on an AVX-512-BF16 CPU (no bf16
+# scatter kernel, every level casts; docs/engines.md), so ``bf16-mixed`` on CPU speeds up the
+# dense layers (the pretext decoders, the heads) and keeps the encoder in float32.
+AUTOCAST_DEVICES: tuple[str, ...] = ("cuda",)
+
+
 def sparse_conv(x: Tensor, weight_krsc: Tensor, kmap: KernelMap) -> Tensor:
-    """Apply a sparse conv; autocast-aware (casts to the autocast dtype, like ``custom_fwd``)."""
+    """Apply a sparse conv; autocast-aware: on an :data:`AUTOCAST_DEVICES` device it casts to the
+    autocast dtype (like ``custom_fwd``), elsewhere it runs in the weight's dtype."""
     device_type = x.device.type
     c_out, c_in = weight_krsc.shape[0], weight_krsc.shape[-1]
     w = weight_krsc.reshape(c_out, -1, c_in)  # (C_out, K, C_in): a view of the parameter
     if torch.is_autocast_enabled(device_type):
-        dtype = torch.get_autocast_dtype(device_type)
+        dtype = (
+            torch.get_autocast_dtype(device_type) if device_type in AUTOCAST_DEVICES else w.dtype
+        )
         x, w = x.to(dtype), w.to(dtype)
         with torch.autocast(device_type, enabled=False):
             return SparseConvFunction.apply(x, w, kmap)
