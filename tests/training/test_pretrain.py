@@ -155,3 +155,40 @@ def test_same_seed_same_weights(tiny_dataset, tmp_path):
     run_pretrain(other, root, cache, tmp_path / "c", accelerator="cpu")
     ck = torch.load(tmp_path / "c" / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
     assert not all(torch.equal(states[0][k], ck["state_dict"][k]) for k in states[0])
+
+
+def test_bf16_mixed_on_cpu_is_the_float32_step_within_bf16_rounding(tiny_dataset):
+    """Under CPU bf16 autocast (Lightning's ``bf16-mixed``) the sparse convs stay float32, the
+    dense layers run in bf16: the loss and the encoder's gradients stay close to 32-true's."""
+    torch.manual_seed(0)
+    module, dm = tiny_top(*tiny_dataset)
+    ds = dm.dataset
+    batch = PretrainCollate(module.task)([ds[(0, 0)], ds[(3, 0)]])
+    conv = module.encoder.up_blocks[-1].conv1  # a sparse conv
+    seen = []
+    conv.register_forward_hook(lambda m, args, out: seen.append(out.features.dtype))
+    grads, losses = [], []
+    for mixed in (False, True):
+        module.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16, enabled=mixed):
+            loss, _ = module(batch)
+        loss.backward()
+        losses.append(float(loss.detach()))
+        assert conv.weight.grad is not None and conv.weight.grad.dtype == torch.float32
+        grads.append(torch.cat([p.grad.flatten() for p in module.encoder.parameters()]))
+    assert seen == [torch.float32, torch.float32]
+    assert abs(losses[1] - losses[0]) < 0.02 * abs(losses[0])
+    cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
+    assert cos > 0.98, float(cos)
+
+
+def test_bf16_mixed_run_on_cpu(tiny_dataset, tmp_path):
+    root, cache = tiny_dataset
+    over = [*TINY, "train.max_steps=2", "train.precision=bf16-mixed"]
+    res = run_pretrain(
+        build("pretrain", "cpu-small", overrides=over), root, cache, tmp_path, accelerator="cpu"
+    )
+    assert res.global_step == 2
+    ck = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
+    weights = [v for v in ck["state_dict"].values() if v.is_floating_point()]
+    assert weights and all(v.dtype == torch.float32 and v.isfinite().all() for v in weights)
