@@ -12,7 +12,8 @@ Protocol, per task, engine and torch thread count, each in its own subprocess (s
 memory is its own: ``ru_maxrss`` of the process on CPU, with its growth over the process before
 the model was built; ``torch.cuda.max_memory_allocated`` on CUDA): one warm-up step, then the
 median of ``--iters`` training steps (forward, loss, backward, Adam) at batch ``--batch``, and the
-median inference time of one sample (no gradient); data loading is excluded.
+median inference time of one sample (no gradient); data loading is excluded. ``--precisions``
+times several Lightning precision settings (the forward under autocast, as ``MixedPrecision``).
 
     python benchmarks/finetune.py                          # tiny plan, CPU, both tasks
     python benchmarks/finetune.py --plan paper --device cuda --engines spconv --threads 4

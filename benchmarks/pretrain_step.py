@@ -13,6 +13,8 @@ built once (timed per sample: sample building + augmentation + ``make_targets``)
 warm-up step and ``--steps`` timed steps of encoder + task loss + backward + AdamW on that batch;
 the median is reported ("step s"). "task s" is the method's own part alone: its decoder, loss
 and backward on fixed encoder features (the encoder's cost is common to all methods).
+``--precisions`` runs each method under several Lightning precision settings, each in its own
+process: the forward (and the task part's forward) under autocast, as ``MixedPrecision`` does.
 
     python benchmarks/pretrain_step.py                       # CPU, cpu-small profile, batch 2
     python benchmarks/pretrain_step.py --device cuda --profile paper --batch 2

@@ -177,6 +177,7 @@ def test_bf16_mixed_on_cpu_is_the_float32_step_within_bf16_rounding(tiny_dataset
         assert conv.weight.grad is not None and conv.weight.grad.dtype == torch.float32
         grads.append(torch.cat([p.grad.flatten() for p in module.encoder.parameters()]))
     assert seen == [torch.float32, torch.float32]
+    assert losses[1] != losses[0]  # the dense layers did run in bf16
     assert abs(losses[1] - losses[0]) < 0.02 * abs(losses[0])
     cos = torch.nn.functional.cosine_similarity(grads[0], grads[1], dim=0)
     assert cos > 0.98, float(cos)
