@@ -37,7 +37,9 @@ from topmos.training.datamodule import PretrainDataModule
 from topmos.training.module import PretrainModule, SamplesPerSecond
 from topmos.training.trainer import (
     CKPT_DIR,
+    bf16_hint,
     check_resume,
+    cpu_has_native_bf16,
     last_checkpoint,
     make_trainer,
     prepare_run,
@@ -222,3 +224,6 @@ def _announce(
         + (f"\n  resuming from {ckpt_path}" if ckpt_path is not None else ""),
         flush=True,
     )
+    hint = bf16_hint(config.method, accelerator, precision, cpu_has_native_bf16())
+    if hint is not None:
+        print(hint, flush=True)

@@ -39,6 +39,26 @@ def resolve_precision(precision: str, accelerator: str) -> str:
     return "16-mixed" if accelerator == "gpu" else "32-true"
 
 
+def cpu_has_native_bf16() -> bool:
+    """Whether this CPU computes bfloat16 natively (AVX512_BF16 or AMX), as torch detects it."""
+    cpu = getattr(torch, "cpu", None)
+    checks = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(bool(getattr(cpu, name, lambda: False)()) for name in checks)
+
+
+def bf16_hint(method: str, accelerator: str, precision: str, native_bf16: bool) -> str | None:
+    """A one-line pointer to ``bf16-mixed`` for TOP pre-training in float32 on a CPU with native
+    bf16, where it ran the ``cpu-small`` step 1.75x faster (docs/engines.md); else None."""
+    if method != "top" or accelerator != "cpu" or precision not in ("32-true", "32"):
+        return None
+    if not native_bf16:
+        return None
+    return (
+        "  this CPU has native bf16: --set train.precision=bf16-mixed ran TOP's step 1.75x "
+        "faster on one (decoder in bf16, encoder float32; losses within 0.1 %, docs/engines.md)"
+    )
+
+
 def last_checkpoint(run_dir: str | Path) -> Path | None:
     p = Path(run_dir) / CKPT_DIR / LAST
     return p if p.is_file() else None
