@@ -1,5 +1,5 @@
 """The import-layer contracts of pyproject.toml ([tool.importlinter]) hold for this checkout's src/,
-so the README's test command checks them too (``.ci/run`` also runs lint-imports itself)."""
+so the README's test command (what ``.ci/run`` runs) checks them."""
 
 from __future__ import annotations
 

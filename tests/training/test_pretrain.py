@@ -183,13 +183,14 @@ def test_bf16_mixed_on_cpu_is_the_float32_step_within_bf16_rounding(tiny_dataset
     assert cos > 0.98, float(cos)
 
 
-def test_bf16_mixed_run_on_cpu(tiny_dataset, tmp_path):
+def test_bf16_mixed_run_on_cpu(tiny_dataset, tmp_path, capsys):
     root, cache = tiny_dataset
     over = [*TINY, "train.max_steps=2", "train.precision=bf16-mixed"]
     res = run_pretrain(
         build("pretrain", "cpu-small", overrides=over), root, cache, tmp_path, accelerator="cpu"
     )
     assert res.global_step == 2
+    assert "precision bf16-mixed" in capsys.readouterr().out  # the trainer got the setting
     ck = torch.load(tmp_path / "ckpt" / "last.ckpt", map_location="cpu", weights_only=True)
     weights = [v for v in ck["state_dict"].values() if v.is_floating_point()]
     assert weights and all(v.dtype == torch.float32 and v.isfinite().all() for v in weights)
