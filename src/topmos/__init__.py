@@ -14,4 +14,9 @@ docs/architecture.md)::
     geometry/  io.py      numpy only: rays, overlap, occupancy; atomic writes, progress
 """
 
-__version__ = "0.1.0"
+from importlib.metadata import PackageNotFoundError, version
+
+try:
+    __version__ = version("topmos")  # the installed distribution's, i.e. pyproject.toml's
+except PackageNotFoundError:  # imported from a source tree that was never installed
+    __version__ = "0+unknown"

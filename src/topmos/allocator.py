@@ -8,7 +8,7 @@ again. ``TOPMOS_ALLOCATOR=tuned`` makes :func:`tune_cpu_allocator` raise the mma
 2 GiB and stop trimming the heap, so a freed activation is reused by the next step instead of
 being returned to the kernel; the process then keeps its high-water mark of heap memory.
 
-It is opt-in because the evidence is mixed. On the 2-core AMD EPYC VM of docs/engines.md, same
+It is opt-in because the evidence is mixed. On the 2-core AMD EPYC VM of docs/benchmarks.md, same
 losses to the last digit: beside another job (load 4) the TOP pre-training step went 4.26 ->
 2.01 s; on the idle machine one run went 1.76 -> 2.50 s, but 5 interleaved rounds later gave a
 median of 1.36 -> 1.24 s, and the encoder was slower with it in 4 of 6 idle runs. The default

@@ -153,8 +153,24 @@ app = TopmosTyper(
 )
 
 
+def _print_version(value: bool) -> None:
+    if value:
+        from topmos import __version__
+
+        typer.echo(f"topmos {__version__}")
+        raise typer.Exit()
+
+
 @app.callback()
-def _root() -> None:
+def _root(
+    version: bool = typer.Option(
+        False,
+        "--version",
+        callback=_print_version,
+        is_eager=True,
+        help="Print the topmos version and exit.",
+    ),
+) -> None:
     """TOP: temporal overlapping prediction for LiDAR moving object segmentation."""
 
 

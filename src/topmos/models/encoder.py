@@ -170,7 +170,7 @@ class SparseUNet4D(nn.Module):
             return feats
         # nn.Linear's formula with W^T as a row-major copy (d x p7 floats): autograd then forms
         # the weight gradient as x^T g, (p7 x V)(V x d), instead of g^T x, (d x V)(V x p7), which
-        # MKL ran 11-14x slower for p7 = 8 (112-139 against 8 ms at 107k voxels, docs/engines.md)
+        # MKL ran 11-14x slower for p7 = 8 (112-139 against 8 ms at 107k voxels, docs/benchmarks.md)
         return torch.addmm(self.final.bias, feats, self.final.weight.t().contiguous())
 
     # -- point level -------------------------------------------------------------------------

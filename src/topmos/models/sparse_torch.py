@@ -399,7 +399,7 @@ class SparseConvFunction(torch.autograd.Function):
 
 # Devices whose sparse convs follow autocast into its lower precision. On CPU they stay float32:
 # under bf16 autocast the paper plan's encoder ran 1.3x slower on an AVX-512-BF16 CPU (no bf16
-# scatter kernel, every level casts; docs/engines.md), so ``bf16-mixed`` on CPU speeds up the
+# scatter kernel, every level casts; docs/benchmarks.md), so ``bf16-mixed`` on CPU speeds up the
 # dense layers (the pretext decoders, the heads) and keeps the encoder in float32.
 AUTOCAST_DEVICES: tuple[str, ...] = ("cuda",)
 

@@ -48,14 +48,14 @@ def cpu_has_native_bf16() -> bool:
 
 def bf16_hint(method: str, accelerator: str, precision: str, native_bf16: bool) -> str | None:
     """A one-line pointer to ``bf16-mixed`` for TOP pre-training in float32 on a CPU with native
-    bf16, where it ran the ``cpu-small`` step 1.75x faster (docs/engines.md); else None."""
+    bf16, where it ran the ``cpu-small`` step 1.75x faster (docs/benchmarks.md); else None."""
     if method != "top" or accelerator != "cpu" or precision not in ("32-true", "32"):
         return None
     if not native_bf16:
         return None
     return (
         "  this CPU has native bf16: --set train.precision=bf16-mixed ran TOP's step 1.75x "
-        "faster on one (decoder in bf16, encoder float32; losses within 0.1 %, docs/engines.md)"
+        "faster on one (decoder in bf16, encoder float32; losses within 0.1 %, docs/benchmarks.md)"
     )
 
 

@@ -13,7 +13,7 @@ train:
   # 25x slower with 2 threads than with 1 (measured here)
   cpu_threads: 1
   # precision stays 32-true; on a CPU with native bf16 (AVX512_BF16 / AMX) --set
-  # train.precision=bf16-mixed ran TOP's step 1.75x faster, losses within 0.1 % (docs/engines.md)
+  # train.precision=bf16-mixed ran TOP's step 1.75x faster, losses within 0.1 % (docs/benchmarks.md)
 methods:
   top:
     pretext: {max_recon_beams: 2048, max_overlap_samples: 20000}
