@@ -20,10 +20,11 @@ PAGES = [ROOT / "README.md", *sorted((ROOT / "docs").rglob("*.md"))]
 
 HISTORY = [
     re.compile(r"\bissues?\s*#?\s*\d+", re.I),  # issue 15, issues 11 and 13, issue #26
-    re.compile(r"\b(?:before|after|since|until)[ -]the[ -]issue\b|\b(?:before|after)[ -]issue\b", re.I),
+    re.compile(r"\b(?:before|after|since)[ -](?:the[ -])?issue\b", re.I),  # before-issue step
     re.compile(r"(?<![\w/.-])#\d+\b"),  # a bare tracker number; `spconv#563` names a project
     re.compile(r"\b(?:this|same|one|next|its|helper|within the|the session's) sessions?\b", re.I),
     re.compile(r"\bthis branch\b", re.I),
+    re.compile(r"\b(?:the|this|that) issue's\b", re.I),  # "6 % above the issue's targets"
 ]
 
 
@@ -61,9 +62,11 @@ def test_the_check_finds_history_and_spares_other_projects():
         "fixed in #26.",
         "(#3)",
         "the step before-issue",
+        "since the issue was fixed",
         "measured in this session",
         "same machine, same session",
         "after this branch",
+        "above the issue's targets",
     ]:
         assert history(text), text
     for text in [

@@ -1,5 +1,6 @@
 """The README runs as written: its two commands are the ones CI runs, and the commands of its
-code blocks (the pipeline step by step, the synthetic world, your own data) run in order,
+code blocks (the pipeline step by step, your own data; the synthetic world's example in
+docs/simulator.md) run in order,
 shrunken only by documented options (fewer scans, one epoch, a few evaluated scans) so that the
 walkthrough takes about a minute or two on 2 cores (marked slow; .ci/run runs it)."""
 
@@ -17,6 +18,7 @@ from topmos.cli import app
 
 ROOT = Path(__file__).resolve().parents[2]
 README = (ROOT / "README.md").read_text()
+SIMULATOR = (ROOT / "docs" / "simulator.md").read_text()
 DEMO = 'pip install torch==2.13.0 -e ".[cpu,nuscenes]" && topmos demo --out topmos-demo'
 TESTS = 'pip install torch==2.13.0 -e ".[cpu,dev]" && python -m pytest -q'
 
@@ -32,9 +34,9 @@ SHRINK = {
 SCANS = {"20": "15", "100": "24"}  # 15: show-overlap --scan 8 needs 8 + 6 future scans
 
 
-def bash_blocks(after_heading: str) -> list[str]:
-    """The lines of the first ```bash block after the heading ``after_heading``."""
-    part = README.split(after_heading, 1)[1]
+def bash_blocks(after_heading: str, text: str = README) -> list[str]:
+    """The lines of the first ```bash block after the heading ``after_heading`` of ``text``."""
+    part = text.split(after_heading, 1)[1]
     block = re.search(r"```bash\n(.*?)```", part, re.S)
     assert block is not None, f"no bash block after {after_heading!r}"
     return [ln for ln in block.group(1).splitlines() if ln.strip()]
@@ -59,7 +61,6 @@ def test_the_two_commands_are_the_ones_of_the_guide_and_ci():
     blocks = re.findall(r"```bash\n(.*?)```", README.split("## The two commands", 1)[1], re.S)
     assert blocks[0].strip() == DEMO and blocks[1].strip() == TESTS
     assert TESTS in (ROOT / ".ci" / "run").read_text()
-    assert DEMO in README.split("## Demo", 1)[1]
 
 
 def _run(args: list[str]) -> str:
@@ -89,7 +90,7 @@ def test_readme_walkthrough_runs_as_written(tmp_path, monkeypatch):
     assert not list((tmp_path / "my_scans").rglob("predictions"))  # the input is left alone
     assert len(list((tmp_path / "eval" / "pictures").glob("*.png"))) >= 1
     # the synthetic world's own example
-    (line,) = bash_blocks("## Synthetic world")
+    (line,) = bash_blocks("# The synthetic world", SIMULATOR)
     _run(topmos_args(line.replace("--scans 20", "--scans 3")))  # type: ignore[arg-type]
     assert (tmp_path / "out" / "sim.png").is_file()
 
@@ -99,7 +100,7 @@ def test_readme_walkthrough_runs_as_written(tmp_path, monkeypatch):
 def test_readme_own_data_commands_run(tmp_path, monkeypatch):
     """`simulate --format custom --no-poses` then `topmos poses` as in 'Your own data'."""
     monkeypatch.chdir(tmp_path)
-    text = README.split("## Your own data", 1)[1].split("## Documentation", 1)[0]
+    text = README.split("## Your own data", 1)[1].split("## The pipeline", 1)[0]
     sim = re.search(r"`(topmos simulate [^`]*--format custom[^`]*)`", text, re.S)
     assert sim is not None
     _run(topmos_args(" ".join(sim.group(1).split())))  # type: ignore[arg-type]

@@ -23,7 +23,7 @@ def demo(
     """Simulate -> preprocess -> pre-train TOP -> fine-tune (TOP vs scratch) -> evaluate.
 
     About 4.5 minutes on 2 idle CPU cores (4.4 measured on an Intel Xeon VM; a loaded machine
-    takes several times longer: README, Demo); prints the side-by-side table of
+    takes several times longer: docs/benchmarks.md); prints the side-by-side table of
     the paper's metrics plus the path of a picture. A smoke test, not the paper's numbers.
     """
     from topmos.pipelines.demo import QUICK, DemoSettings, run_demo
