@@ -9,9 +9,9 @@ import re
 from pathlib import Path
 from typing import Any
 
-import click
 import pytest
 import typer
+from typer.testing import CliRunner
 
 from topmos.cli import app
 
@@ -40,16 +40,22 @@ def history(text: str) -> list[str]:
 
 def _help_texts() -> dict[str, str]:
     """``topmos [GROUP] COMMAND --help`` for every command and group, as a user sees it."""
-    root = typer.main.get_command(app)
-    out: dict[str, str] = {}
+    paths: list[list[str]] = []
 
-    def walk(cmd: Any, parent: click.Context | None, path: str) -> None:
-        ctx = click.Context(cmd, info_name=path.split()[-1], parent=parent, terminal_width=100)
-        out[path] = cmd.get_help(ctx)
+    def walk(cmd: Any, path: list[str]) -> None:
+        paths.append(path)
         for name, sub in getattr(cmd, "commands", {}).items():
-            walk(sub, ctx, f"{path} {name}")
+            walk(sub, [*path, name])
 
-    walk(root, None, "topmos")
+    walk(typer.main.get_command(app), [])
+    out = {}
+    for path in paths:
+        res = CliRunner().invoke(app, [*path, "--help"], terminal_width=100)
+        assert res.exit_code == 0, res.output
+        # rich's panel borders out, lines joined: a phrase wrapped over two lines still matches
+        out[" ".join(["topmos", *path])] = " ".join(
+            re.sub("[\u2500-\u257f]", " ", res.output).split()
+        )
     return out
 
 
@@ -92,5 +98,6 @@ def test_pages_hold_no_process_history(page: Path):
 def test_help_texts_hold_no_process_history():
     texts = _help_texts()
     assert {"topmos", "topmos pretrain", "topmos labels nuscenes", "topmos reproduce"} <= set(texts)
+    assert "Usage: topmos labels nuscenes [OPTIONS] {dataroot}" in texts["topmos labels nuscenes"]
     bad = [f"{cmd} --help: {m}" for cmd, text in texts.items() for m in history(text)]
     assert not bad, "\n".join(bad)
