@@ -25,7 +25,17 @@ def test_dry_run_prints_the_plan_and_writes_nothing(tmp_path) -> None:
     assert not out.exists()
     t1 = runner.invoke(
         app,
-        ["reproduce", "table1", "--scale", "cpu", "--out", str(out), "--dry-run", "--seeds", "5"],
+        [
+            "reproduce",
+            "table1",
+            "--scale",
+            "cpu",
+            "--out",
+            str(out),
+            "--dry-run",
+            "--num-seeds",
+            "5",
+        ],
     )
     assert t1.exit_code == 0 and "table1 at scale cpu" in t1.output
 

@@ -218,11 +218,12 @@ def test_step_schedule_by_hand() -> None:
     assert s.steps(scans=100, batch=2) == 30
     cfg = s.apply({"train": {"batch_size": 2}, "optim": {}}, scans=20)
     assert cfg["train"]["max_steps"] == 20 and cfg["train"]["epochs"] == 2
-    assert cfg["val_every_n_epochs"] == 1
+    # 3 validations over 20 steps: every 7 steps (7, 14) and the final state (20)
+    assert cfg["val_every_n_steps"] == 7
     assert cfg["optim"]["lr_decay_unit"] == "step"
     assert cfg["optim"]["lr_decay"] ** 20 == pytest.approx(0.5)
     cfg = s.apply({"train": {"batch_size": 2}}, scans=4)  # 10 steps, 2 per epoch: 5 epochs
-    assert cfg["train"]["epochs"] == 5 and cfg["val_every_n_epochs"] == 1
+    assert cfg["train"]["epochs"] == 5 and cfg["val_every_n_steps"] == 4  # 4, 8 and 10
     assert StepSchedule().apply({"train": {"epochs": 7}}, 3) == {"train": {"epochs": 7}}
 
 

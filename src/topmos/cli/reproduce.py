@@ -22,8 +22,31 @@ def reproduce_cmd(
         None, "--world", help="WorldConfig YAML of the synthetic street (as topmos simulate)"
     ),
     seed: int = typer.Option(0, "--seed", help="seed family of the synthetic worlds"),
-    seeds: int | None = typer.Option(
-        None, "--seeds", help="fine-tuning seeds per cell (default: the scale's, >= 3 at cpu)"
+    num_seeds: int | None = typer.Option(
+        None, "--num-seeds", help="fine-tuning seeds per cell, 0..N-1 (default: the scale's)"
+    ),
+    seeds: str | None = typer.Option(
+        None,
+        "--seeds",
+        help="sub-grid: only these seeds, e.g. 0,2 or 3-5 (seeds beyond the scale's add cells)",
+    ),
+    inits: str | None = typer.Option(
+        None, "--inits", help="sub-grid: only these rows, e.g. scratch,top"
+    ),
+    fractions: str | None = typer.Option(
+        None, "--fractions", help="sub-grid: only these labelled fractions, e.g. 0.05,0.1"
+    ),
+    store: Path | None = typer.Option(
+        None,
+        "--store",
+        help="folder of the finished stages' small results (commit it): restored into --out "
+        "first, every finished stage saved into it",
+    ),
+    accept_code: str | None = typer.Option(
+        None,
+        "--accept-code",
+        help="stage kinds (comma list, or all) whose runs finished under other code are kept "
+        "when their settings match; the report lists them",
     ),
     nuscenes: Path | None = typer.Option(None, "--nuscenes", help="paper scale: nuScenes root"),
     kitti: Path | None = typer.Option(None, "--kitti", help="paper scale: SemanticKITTI root"),
@@ -84,21 +107,28 @@ def reproduce_cmd(
             from dataclasses import replace
 
             sc = replace(sc, costs=UnitCosts.load(step_times))
-        if seeds is not None and seeds < 1:
-            raise ValueError("--seeds must be >= 1")
+        if num_seeds is not None and num_seeds < 1:
+            raise ValueError("--num-seeds must be >= 1")
+        if num_seeds is not None and seeds is not None:
+            raise ValueError("give --num-seeds or --seeds, not both")
         if (world is not None or seed) and not sc.synthetic:
             raise ValueError("--world and --seed choose a synthetic world: not for --scale paper")
         if (nuscenes or kitti) and sc.synthetic:
             raise ValueError("--nuscenes / --kitti are the real roots of --scale paper")
         opts = ReproduceOptions(
             experiments=expand(experiments),
-            scale=sc.with_seeds(seeds),
+            scale=sc.with_seeds(num_seeds),
             out=out,
             seed=seed,
             world=read_yaml_mapping(world) if world is not None else None,
             nuscenes=nuscenes,
             kitti=kitti,
             overrides=parse_overrides(set_),
+            inits=_names(inits, "--inits"),
+            fractions=_floats(fractions, "--fractions"),
+            seeds=_ints(seeds, "--seeds"),
+            store=store,
+            accept_code=_names(accept_code, "--accept-code") or (),
         )
         slurm = SlurmOptions(
             partition=partition, gpus=gpus, cpus=cpus, time_min=time_min, mem_gb=mem_gb
@@ -145,3 +175,40 @@ def reproduce_cmd(
         typer.echo(f"report: {out / 'report.md'}{partial}")
     if not run.ok:
         raise typer.Exit(1)
+
+
+def _names(text: str | None, flag: str) -> tuple[str, ...] | None:
+    if text is None:
+        return None
+    names = tuple(x.strip() for x in text.split(",") if x.strip())
+    if not names:
+        raise ValueError(f"{flag}: name at least one")
+    return names
+
+
+def _floats(text: str | None, flag: str) -> tuple[float, ...] | None:
+    names = _names(text, flag)
+    if names is None:
+        return None
+    try:
+        return tuple(float(x) for x in names)
+    except ValueError:
+        raise ValueError(f"{flag} {text!r}: expected numbers, e.g. 0.05,0.1") from None
+
+
+def _ints(text: str | None, flag: str) -> tuple[int, ...] | None:
+    """``0,2`` or ``3-5`` (inclusive) or both, in the given order without repeats."""
+    names = _names(text, flag)
+    if names is None:
+        return None
+    out: list[int] = []
+    try:
+        for part in names:
+            a, sep, b = part.partition("-")
+            values = range(int(a), int(b) + 1) if sep else [int(a)]
+            out += [v for v in values if v not in out]
+    except ValueError:
+        raise ValueError(f"{flag} {text!r}: expected seeds, e.g. 0,2 or 3-5") from None
+    if not out or min(out) < 0:
+        raise ValueError(f"{flag} {text!r}: expected seeds >= 0")
+    return tuple(out)

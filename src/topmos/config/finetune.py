@@ -124,6 +124,8 @@ class FinetuneConfig(Config):
     loss: LossSettings = LossSettings()
     train: TrainSettings = TrainSettings(epochs=400, batch_size=4)
     val_every_n_epochs: int = Field(1, ge=1)
+    # validate every N optimiser steps, across epochs (instead of every N epochs); None: epochs
+    val_every_n_steps: int | None = Field(None, ge=1)
 
     @property
     def selection_metrics(self) -> tuple[str, ...]:

@@ -212,6 +212,7 @@ def evaluate_checkpoint(
     all_scans: bool = False,
     options: dict[str, Any] | None = None,
     threads: int | None = None,
+    sample_seed: int | None = None,
 ) -> EvaluationResult:
     """Evaluate a ``topmos finetune`` checkpoint on ``split`` of the dataset at ``data_path``
     (a semantic-segmentation checkpoint goes to :func:`evaluate_semseg_checkpoint`).
@@ -224,7 +225,9 @@ def evaluate_checkpoint(
     ``excluded_scans``; ``all_scans`` evaluates every scan, the first ones of a sequence with the
     history they have (fewer input scans, as 4DMOS), e.g. for a benchmark submission.
     options: reader options over the checkpoint's ``data.options`` (e.g. ``version``).
-    threads: CPU threads of the network (:func:`cpu_threads`).
+    threads: CPU threads of the network (:func:`cpu_threads`). sample_seed: the seed of the
+    ``max_scans`` subset (None: the checkpoint's ``train.seed``; a fixed one gives every run the
+    same test scans).
     """
     checkpoint = Path(checkpoint)
     if (write_predictions or pictures > 0) and out_dir is None:
@@ -250,6 +253,7 @@ def evaluate_checkpoint(
                 console=console,
                 options=options,
                 threads=threads,
+                sample_seed=sample_seed,
             )
         net, config = model.net, model.config
     data = config.data
@@ -269,7 +273,8 @@ def evaluate_checkpoint(
         if excluded
         else ""
     )
-    keyframes = sample_keyframes(sequences, max_scans, config.train.seed, 2, window)
+    seed = config.train.seed if sample_seed is None else sample_seed
+    keyframes = sample_keyframes(sequences, max_scans, seed, 2, window)
     keys = [(sequences[s].name, k) for s, k in keyframes]
     wanted = picture_keys(keys, pictures)
     writer = None
@@ -594,6 +599,7 @@ def evaluate_semseg_checkpoint(
     console: Any = None,
     options: dict[str, Any] | None = None,
     threads: int | None = None,
+    sample_seed: int | None = None,
 ) -> EvaluationResult:
     """Per-class IoU and mIoU of a semantic-segmentation checkpoint on ``split`` of a dataset.
 
@@ -602,6 +608,7 @@ def evaluate_semseg_checkpoint(
     (:data:`CONVENTION_OF_SPACE`: the devkit's for nuScenes, semantic-kitti-api's for KITTI). With
     ``out_dir``: ``metrics.json`` (report, the files' score, checkpoint, data, split, config),
     ``confusion.json``, ``predictions/`` (:class:`SemsegPredictionFiles`) and ``pictures/``.
+    sample_seed: the seed of the ``max_scans`` subset (None: the checkpoint's ``train.seed``).
     """
     checkpoint = Path(checkpoint)
     config, space = model.config, model.label_space
@@ -623,7 +630,8 @@ def evaluate_semseg_checkpoint(
     if (write_predictions or pictures > 0) and out_dir is None:
         raise ConfigError("writing predictions or pictures needs an output folder (--out)")
     out = Path(out_dir) if out_dir is not None else None
-    keyframes = sample_keyframes(sequences, max_scans, config.train.seed, salt=2)
+    seed = config.train.seed if sample_seed is None else sample_seed
+    keyframes = sample_keyframes(sequences, max_scans, seed, salt=2)
     keys = [(sequences[s].name, k) for s, k in keyframes]
     wanted = picture_keys(keys, pictures)
     writer = None

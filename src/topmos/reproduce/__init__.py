@@ -17,6 +17,7 @@ from __future__ import annotations
 import json
 import math
 import shlex
+import socket
 import sys
 import time
 from dataclasses import dataclass, field
@@ -32,7 +33,9 @@ from topmos.reproduce.runner import (
     SlurmOptions,
     publish,
     report_finished,
+    done_stages,
     run_plan,
+    stage_records,
 )
 from topmos.reproduce.scales import SCALES, Scale, UnitCosts, get_scale
 
@@ -82,13 +85,16 @@ class PlanSummary:
 
 
 def describe_plan(plan: Plan, planner: Planner, jobs: int = 1) -> PlanSummary:
-    """The :class:`PlanSummary` of ``plan`` against what its folders already hold."""
+    """The :class:`PlanSummary` of ``plan`` against what its folders and its store already hold
+    (nothing is copied)."""
     kinds: dict[str, KindSummary] = {}
     left_cost: dict[str, float] = {}
+    records, absent = stage_records(plan, planner.store, restore=False)
+    finished = done_stages(plan, records, absent)
     for stage in plan:
         k = kinds.setdefault(stage.kind, KindSummary(stage.kind))
         k.stages += 1
-        done = is_done(plan.folder(stage.name), plan.key(stage.name))
+        done = stage.name in finished
         if done:
             k.done += 1
             left_cost[stage.name] = 0.0
@@ -141,17 +147,23 @@ class ReproduceResult:
     partial: bool = False  # the report covers only the finished stages
 
 
-def _log_run(out: Path, entry: dict[str, Any], index: int | None = None) -> int:
-    """Append (or update) one invocation in ``OUT/runs.json``; returns its index."""
-    path = out / "runs.json"
-    data = read_json(path) or {"runs": []}
+def _log_run(
+    out: Path, entry: dict[str, Any], index: int | None = None, store: Path | None = None
+) -> int:
+    """Append (or update) one invocation in ``OUT/runs.json`` (and in ``STORE/runs.json``, the
+    record that travels with a run across machines: read from there when given); returns its
+    index."""
+    paths = [out / "runs.json"] + ([Path(store) / "runs.json"] if store is not None else [])
+    data = read_json(paths[-1]) or read_json(paths[0]) or {"runs": []}
     runs = data.setdefault("runs", [])
     if index is None:
         runs.append(entry)
         index = len(runs) - 1
     else:
         runs[index].update(entry)
-    atomic_write(path, json.dumps(data, indent=1))
+    for path in paths:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        atomic_write(path, json.dumps(data, indent=1))
     return index
 
 
@@ -179,6 +191,8 @@ def reproduce(
     if dry_run:
         return result
     if report_only:
+        if planner.store is not None:
+            stage_records(plan, planner.store, restore=True)
         result.partial = not report_done(plan)
         result.published = report_finished(plan) if result.partial else publish(plan)
         return result
@@ -194,7 +208,19 @@ def reproduce(
             "threads": threads,
             "launcher": launcher,
             "estimate_s": summary.wall_s if math.isfinite(summary.wall_s) else None,
+            "code": dict(plan.code or {}),
+            "git": _git(),
+            "host": socket.gethostname(),
+            "cpu": _cpu(),
+            "accept_code": list(opts.accept_code),
+            "accepted": dict(plan.accepted),
+            "subgrid": {
+                "inits": list(opts.inits) if opts.inits is not None else None,
+                "fractions": list(opts.fractions) if opts.fractions is not None else None,
+                "seeds": list(opts.seeds) if opts.seeds is not None else None,
+            },
         },
+        store=opts.store,
     )
     t0 = time.perf_counter()
     result.run = run_plan(
@@ -206,6 +232,7 @@ def reproduce(
         slurm=slurm,
         redo_kinds=redo_kinds,
         echo=echo,
+        store=planner.store,
     )
     _log_run(
         opts.out,
@@ -216,12 +243,26 @@ def reproduce(
             "failed": sorted(result.run.failed),
         },
         index,
+        store=opts.store,
     )
     result.published = publish(plan)
     if not result.published:
         result.published = report_finished(plan)
         result.partial = bool(result.published)
     return result
+
+
+def _git() -> str | None:
+    from topmos.reproduce.report import versions
+
+    return versions().get("git")
+
+
+def _cpu() -> str:
+    from topmos.reproduce.report import machine
+
+    m = machine()
+    return f"{m['cpu']}, {m['cores']} cores"
 
 
 def report_done(plan: Plan, report_stage: str = "report") -> bool:

@@ -36,7 +36,14 @@ from pydantic import ValidationError
 from topmos.config import FinetuneConfig, PretrainConfig, build
 from topmos.data.simulator import WorldConfig
 from topmos.reproduce.dag import Plan, Stage
-from topmos.reproduce.scales import INITS, LABELS, METHODS, DataScale, FinetuneScale, Scale
+from topmos.reproduce.scales import (
+    INIT_SPECS,
+    LABELS,
+    METHODS,
+    DataScale,
+    FinetuneScale,
+    Scale,
+)
 from topmos.reproduce.stages import StepSchedule, strip_volatile
 
 EXPERIMENTS = ("table1", "table2", "table3", "table4", "iou", "cdf", "qualitative", "probe")
@@ -63,6 +70,17 @@ class ReproduceOptions:
     nuscenes: Path | None = None
     kitti: Path | None = None
     overrides: dict[str, list[tuple[str, Any]]] = field(default_factory=dict)
+    #: a sub-grid: only these inits, fractions, seeds (None: the scale's); the cells keep the
+    #: keys they have in the full grid, so a full run later finds them done
+    inits: tuple[str, ...] | None = None
+    fractions: tuple[float, ...] | None = None
+    seeds: tuple[int, ...] | None = None
+    #: a committed store of finished stages (:mod:`topmos.reproduce.store`)
+    store: Path | None = None
+    #: stage kinds (or "all") that may keep runs finished with other code (:class:`Plan`)
+    accept_code: tuple[str, ...] = ()
+    #: stage kind -> code fingerprint (None: of the installed source, :mod:`.code`)
+    code: dict[str, str] | None = None
 
 
 def expand(experiments: Iterable[str]) -> tuple[str, ...]:
@@ -88,19 +106,64 @@ class Planner:
     """Adds the stages of the asked experiments to one :class:`Plan` (module docstring)."""
 
     def __init__(self, opts: ReproduceOptions) -> None:
+        from topmos.reproduce.code import code_fingerprints
+        from topmos.reproduce.store import Store, previous_records
+
         self.o = opts
         self.s = opts.scale
-        self.plan = Plan(opts.out)
+        self.store = Store(opts.store) if opts.store is not None else None
+        code = opts.code if opts.code is not None else code_fingerprints()
+        previous = None
+        if opts.accept_code:
+            found = previous_records(opts.out, self.store)
+            previous = lambda name: found.get(name, [])  # noqa: E731
+        self.plan = Plan(opts.out, code, opts.accept_code, previous)
         self.cells: dict[str, list[dict[str, Any]]] = {}
         self.notes: list[str] = []
+        self._check_subgrid()
         try:
-            world = WorldConfig.model_validate(opts.world or {})
+            world = WorldConfig.model_validate({**dict(self.s.world), **(opts.world or {})})
         except ValidationError as exc:
             errors = "; ".join(
                 f"{'.'.join(str(x) for x in e['loc']) or 'world'}: {e['msg']}" for e in exc.errors()
             )
             raise ValueError(f"--world: {errors}") from None
         self.world = world.model_dump(mode="json")
+
+    def _check_subgrid(self) -> None:
+        s, o = self.s, self.o
+        known = set(s.inits) | set(s.ablation_inits)
+        bad = sorted(set(o.inits or ()) - known)
+        if bad:
+            raise ValueError(
+                f"--inits: {', '.join(bad)} not in this scale's rows ({', '.join(sorted(known))})"
+            )
+        fractions = {f for fs in s.fractions.values() for f in fs}
+        bad_f = sorted(f for f in (o.fractions or ()) if not any(_same(f, g) for g in fractions))
+        if bad_f:
+            raise ValueError(
+                f"--fractions: {', '.join(f'{x:g}' for x in bad_f)} not in this scale's fractions "
+                f"({', '.join(f'{x:g}' for x in sorted(fractions))})"
+            )
+
+    def inits(self, rows: tuple[str, ...]) -> tuple[str, ...]:
+        """``rows`` within the sub-grid's inits."""
+        return rows if self.o.inits is None else tuple(r for r in rows if r in self.o.inits)
+
+    def fractions(self, experiment: str) -> tuple[float, ...]:
+        fs = self.s.fractions[experiment]
+        if self.o.fractions is None:
+            return fs
+        return tuple(f for f in fs if any(_same(f, g) for g in self.o.fractions))
+
+    def seeds(self, secondary: bool = False) -> tuple[int, ...]:
+        if self.o.seeds is not None:
+            return tuple(self.o.seeds)
+        return self.s.seeds_secondary if secondary else self.s.seeds
+
+    def pretrain_seed(self, seed: int) -> int:
+        """The pre-training run a cell seed fine-tunes (:attr:`Scale.pretrain_seeds`)."""
+        return seed % max(1, self.s.pretrain_seeds)
 
     # --- data ----------------------------------------------------------------------------
 
@@ -167,16 +230,17 @@ class Planner:
 
     # --- pre-training ------------------------------------------------------------------------
 
-    def pretrain_config(self, method: str, variant: str) -> PretrainConfig:
+    def pretrain_config(self, method: str, variant: str, pseed: int = 0) -> PretrainConfig:
         s = self.s
-        ov: list[tuple[str, Any]] = [("method", method), ("train.seed", 0)]
+        ov: list[tuple[str, Any]] = [("method", method), ("train.seed", pseed)]
         if s.pretrain_steps is not None:
             ov += [("train.max_steps", s.pretrain_steps), ("train.epochs", 10_000)]
         if s.pretrain_batch is not None:
             ov.append(("train.batch_size", s.pretrain_batch))
         ov.append(("data.max_samples", s.pretrain_max_samples))
-        if variant == "top_overlap":
-            ov.append(("pretext.use_recon", False))
+        spec = INIT_SPECS.get(variant)
+        if spec is not None:
+            ov += list(spec.pretrain)
         ov += self.o.overrides.get("pretrain", [])
         ov += self.o.overrides.get(f"pretrain.{method}", [])
         return build("pretrain", s.pretrain_profile, overrides=ov)
@@ -212,13 +276,18 @@ class Planner:
         w = self.pretrain_config(method, method).data.window
         return d.train * len(w.keyframes(d.scans))
 
-    def export(self, variant: str) -> str:
-        """The export stage of pre-training ``variant`` (a method or ``top_overlap``)."""
-        name = f"export/nus/{variant}"
+    def export(self, variant: str, pseed: int = 0) -> str:
+        """The export stage of pre-training ``variant`` (an init of :data:`INIT_SPECS` with a
+        method) with pre-training seed ``pseed`` (names without a suffix for seed 0)."""
+        tail = variant if pseed == 0 else f"{variant}/p{pseed}"
+        name = f"export/nus/{tail}"
         if name in self.plan:
             return name
-        method = "top" if variant.startswith("top") else variant
-        cfg = self.pretrain_config(method, variant)
+        spec = INIT_SPECS.get(variant)
+        if spec is None or spec.method is None:
+            raise ValueError(f"init {variant!r} has no pre-training method")
+        method = spec.method
+        cfg = self.pretrain_config(method, variant, pseed)
         deps = {"data": self.data("nus")}
         if method == "top":
             deps["cache"] = self.preprocess()
@@ -228,7 +297,7 @@ class Planner:
         cost = _u(step_cost) * steps * self._rays("nus") * (
             cfg.train.batch_size / c.reference_batch
         ) + _u(c.pretrain_overhead)
-        pre = f"pretrain/nus/{variant}"
+        pre = f"pretrain/nus/{tail}"
         self.plan.add(
             Stage(
                 pre,
@@ -261,7 +330,7 @@ class Planner:
         return self.s.transfer if target == "kitti" else self.s.mos
 
     def finetune_config(
-        self, target: str, task: str, fraction: float, seed: int
+        self, target: str, task: str, fraction: float, seed: int, init: str = "scratch"
     ) -> tuple[FinetuneConfig, FinetuneScale]:
         fs = self._fscale(target, task)
         ov: list[tuple[str, Any]] = [
@@ -283,6 +352,9 @@ class Planner:
         ov += list(fs.overrides)
         if task == "probe":
             ov.append(("head.hidden", []))  # a linear head
+        spec = INIT_SPECS.get(init)
+        if spec is not None:
+            ov += list(spec.finetune)
         ov += self.o.overrides.get("finetune", [])
         return build("finetune", fs.profile, overrides=ov), fs
 
@@ -292,10 +364,13 @@ class Planner:
         name = f"evaluate/{tail}"
         if name in self.plan:
             return name
-        cfg, fs = self.finetune_config(target, task, fraction, seed)
+        cfg, fs = self.finetune_config(target, task, fraction, seed, init)
         deps = {"data": self.data(target)}
-        if init != "scratch":
-            deps["init"] = self.export(init)
+        spec = INIT_SPECS.get(init)
+        if spec is None:
+            raise ValueError(f"unknown init {init!r}; known: {', '.join(INIT_SPECS)}")
+        if spec.method is not None:
+            deps["init"] = self.export(init, self.pretrain_seed(seed))
         scans = self._labelled_scans(target, cfg)
         steps = fs.schedule.steps(scans, cfg.train.batch_size)
         if steps is None:
@@ -327,7 +402,8 @@ class Planner:
                 units={"steps": steps, "labelled_scans": scans, "val_scans": vals * val_scans},
             )
         )
-        metrics = list(cfg.selection_metrics)
+        # the paper's selections, and the last checkpoint (no selection, never a degenerate pick)
+        metrics = [*cfg.selection_metrics, *(["last"] if cfg.task == "mos" else [])]
         test_scans = fs.test_max_scans or self._test_scans(target)
         ev_cost = len(metrics) * test_scans * eval_scan * 1.3 + _u(c.eval_overhead)
         self.plan.add(
@@ -340,6 +416,8 @@ class Planner:
                     "metrics": metrics,
                     "task": "semseg" if task == "semseg" else "mos",
                     "batch_size": 1,
+                    # the same test scans for every seed and init (the subset's own seed)
+                    "sample_seed": 0,
                 },
                 {"data": deps["data"], "finetune": ft},
                 cost=ev_cost,
@@ -386,32 +464,20 @@ class Planner:
     def add(self, experiment: str) -> None:
         s = self.s
         fr = s.fractions
-        if experiment in ("table1", "iou"):
-            fractions = fr["table1"] if experiment == "table1" else fr["iou"]
-            for f in fractions:
-                for seed in s.seeds:
-                    for init in INITS:
-                        self.cell(experiment, "nus", "mos", init, f, seed)
-        elif experiment == "table2":
-            for f in fr["table2"]:
-                for seed in s.seeds_secondary:
-                    for init in INITS:
-                        self.cell(experiment, "kitti", "mos", init, f, seed)
-        elif experiment == "table3":
-            for f in fr["table3"]:
-                for seed in s.seeds_secondary:
-                    for init in INITS:
-                        self.cell(experiment, "nus", "semseg", init, f, seed)
-        elif experiment == "table4":
-            for f in fr["table4"]:
-                for seed in s.seeds:
-                    for init in ("top_overlap", "top"):
-                        self.cell(experiment, "nus", "mos", init, f, seed)
-        elif experiment == "probe":
-            for f in fr["probe"]:
-                for seed in s.seeds_secondary:
-                    for init in INITS:
-                        self.cell(experiment, "nus", "probe", init, f, seed)
+        grid = {
+            "table1": ("nus", "mos", self.inits(s.inits), False),
+            "iou": ("nus", "mos", self.inits(s.inits), False),
+            "table2": ("kitti", "mos", self.inits(s.inits), True),
+            "table3": ("nus", "semseg", self.inits(s.inits), True),
+            "table4": ("nus", "mos", self.inits(s.ablation_inits), False),
+            "probe": ("nus", "probe", self.inits(s.inits), True),
+        }
+        if experiment in grid:
+            target, task, inits, secondary = grid[experiment]
+            for f in self.fractions(experiment):
+                for seed in self.seeds(secondary):
+                    for init in inits:
+                        self.cell(experiment, target, task, init, f, seed)
         elif experiment == "cdf":
             data = self.data("nus")
             d = s.source
@@ -428,10 +494,17 @@ class Planner:
             )
         elif experiment == "qualitative":
             f, seed = fr["qualitative"][0], s.seeds[0]
+            # only when the sub-grid holds the whole panel (else its key would differ)
+            if self.inits(s.inits) != s.inits or f not in self.fractions("qualitative"):
+                return
+            if seed not in self.seeds():
+                return
             deps = {"data": self.data("nus")}
-            for init in INITS:
+            for init in s.inits:
                 ev = self.evaluate("nus", "mos", init, f, seed)
                 deps[init] = ev.replace("evaluate/", "finetune/", 1)
+            for init in s.inits:
+                self.plan.need("qualitative/nus", deps[init], {"best_iou_wo"})
             self.plan.add(
                 Stage(
                     "qualitative/nus",
@@ -439,13 +512,13 @@ class Planner:
                     {
                         "split": TEST_SPLIT["nus"],
                         "metric": "iou_wo",
-                        "inits": list(INITS),
-                        "labels": {i: LABELS[i] for i in INITS},
+                        "inits": list(s.inits),
+                        "labels": {i: LABELS.get(i, i) for i in s.inits},
                         "caption": f"{round(100 * f, 4):g} % labelled, seed {seed}, "
                         "selected by IoU_w/o",
                     },
                     deps,
-                    cost=len(INITS) * 3 * _u(s.costs.eval_scan) + 15.0,
+                    cost=len(s.inits) * 3 * _u(s.costs.eval_scan) + 15.0,
                 )
             )
         else:  # pragma: no cover - expand() guards the names
@@ -466,6 +539,14 @@ class Planner:
                     "bootstrap": self.s.bootstrap,
                     "synthetic": self.s.synthetic,
                     "world_seed": self.o.seed,
+                    "pretrain_seeds": self.s.pretrain_seeds,
+                    "subgrid": {
+                        "inits": list(self.o.inits) if self.o.inits is not None else None,
+                        "fractions": list(self.o.fractions)
+                        if self.o.fractions is not None
+                        else None,
+                        "seeds": list(self.o.seeds) if self.o.seeds is not None else None,
+                    },
                     "overrides": {k: [list(p) for p in v] for k, v in self.o.overrides.items()},
                 },
                 deps,
@@ -473,6 +554,10 @@ class Planner:
             )
         )
         return "report"
+
+
+def _same(a: float, b: float) -> bool:
+    return abs(a - b) < 1e-9
 
 
 def _u(x: float | None) -> float:

@@ -38,16 +38,23 @@ from typing import Any
 from topmos.allocator import tune_cpu_allocator
 from topmos.io import atomic_write
 from topmos.reproduce.dag import (
+    BY_KEY,
     DONE,
     LOG,
     SPEC,
     Plan,
     StageBusy,
+    _paths,
+    has_record,
+    identity,
     is_done,
+    missing_files,
+    pruned_files,
     read_json,
     stage_lock,
     write_done,
 )
+from topmos.reproduce.store import Store
 
 LAUNCHERS = ("local", "slurm", "submitit-local")
 
@@ -152,9 +159,11 @@ def execute_stage(
     spec = read_json(folder / SPEC)
     if spec is None:
         raise FileNotFoundError(f"{folder}: no readable {SPEC}")
+    inputs = {r: Path(p) for r, p in spec["inputs"].items()}
     with stage_lock(folder):
-        if is_done(folder, spec["key"]):
+        if is_done(folder, spec["key"], inputs):
             return read_json(folder / DONE) or {}
+        input_runs = {r: identity(read_json(f / DONE) or {}) for r, f in inputs.items()}
         (folder / DONE).unlink(missing_ok=True)
         (folder / "error.txt").unlink(missing_ok=True)
         started, t0, c0 = time.time(), time.perf_counter(), _cpu_seconds()
@@ -162,7 +171,7 @@ def execute_stage(
             folder=folder,
             name=spec["name"],
             params=spec["params"],
-            inputs={r: Path(p) for r, p in spec["inputs"].items()},
+            inputs=inputs,
             threads=threads,
             accelerator=accelerator,
         )
@@ -184,6 +193,7 @@ def execute_stage(
             wall_s=time.perf_counter() - t0,
             cpu_s=_cpu_seconds() - c0,
             started=started,
+            input_runs=input_runs,
         )
 
 
@@ -205,6 +215,7 @@ class ProgressView:
         self.actual = 0.0
         self.echo = echo
         self.t0 = time.perf_counter()
+        self.on_done: Callable[[str], Any] | None = None  # e.g. save the stage to a store
 
     def ratio(self) -> float:
         """Measured / estimated seconds of the stages finished in this run (1 before any)."""
@@ -254,6 +265,8 @@ class ProgressView:
         self.left.discard(name)
         wall = time.perf_counter() - t
         if error is None:
+            if self.on_done is not None:
+                self.on_done(name)
             self.done += 1
             self.estimated += self.plan.stages[name].cost
             self.actual += float((record or {}).get("wall_s", wall))
@@ -271,21 +284,123 @@ def _hms(s: float) -> str:
     return f"{s // 3600}:{s // 60 % 60:02d}:{s % 60:02d}"
 
 
-def prepare(plan: Plan, redo_kinds: set[str] = frozenset()) -> tuple[list[str], list[str]]:
-    """(stages done before, stages to run) in plan order; writes every ``spec.json`` of the
-    latter and ``OUT/plan.json``. ``redo_kinds``: run the stages of these kinds again."""
+def stage_records(
+    plan: Plan, store: Store | None = None, restore: bool = True
+) -> tuple[dict[str, dict[str, Any]], dict[str, set[str]]]:
+    """The finished run of every stage that has one under its plan key, and the files of it
+    that are absent (left out by a store). ``restore``: copy a stage the folders lack (or hold
+    only in part) from ``store`` first; else read the store's record without copying."""
+    records: dict[str, dict[str, Any]] = {}
+    absent: dict[str, set[str]] = {}
+    for stage in plan:
+        name, folder, key = stage.name, plan.folder(stage.name), plan.key(stage.name)
+        rec = read_json(folder / DONE)
+        miss: set[str] | None = None
+        if rec is not None and rec.get("key") == key:
+            miss = missing_files(folder, rec)
+            if miss and not miss <= pruned_files(folder):
+                rec, miss = None, None  # a file changed or vanished: not a usable record
+        else:
+            rec = None
+        if (rec is None or miss) and store is not None and store.has(plan, name):
+            if restore:
+                store.restore(plan, name)
+                rec = read_json(folder / DONE)
+                miss = missing_files(folder, rec or {})
+            else:
+                rec = read_json(store.folder(stage.kind, key) / DONE)
+                miss = {
+                    f
+                    for f in (rec or {}).get("files", {})
+                    if not (store.folder(stage.kind, key) / f).is_file()
+                }
+        if rec is not None:
+            records[name] = rec
+            absent[name] = miss or set()
+    return records, absent
+
+
+def done_stages(
+    plan: Plan,
+    records: dict[str, dict[str, Any]],
+    absent: dict[str, set[str]],
+    redo_kinds: set[str] = frozenset(),
+) -> set[str]:
+    """The stages that need not run: a finished record whose inputs are still the runs it read
+    (:func:`~topmos.reproduce.dag.identity`), with every file there, or with files missing only
+    where no dependant still to run reads them (:meth:`Plan.need`). A stage that runs makes its
+    dependants stale unless its kind is identified by its key (the data kinds). ``redo_kinds``
+    run again, and so do their dependants."""
+    order = [s.name for s in plan]
+    dependants = plan.direct_dependants()
+    ok: dict[str, bool] = {}
+    for name in order:
+        rec = records.get(name)
+        stage = plan.stages[name]
+        good = rec is not None and stage.kind not in redo_kinds
+        if good and stage.deps:
+            seen = rec.get("input_runs") or {}  # type: ignore[union-attr]
+            for role, dep in stage.deps.items():
+                if not ok[dep] or identity(records[dep]) != seen.get(role):
+                    good = False
+                    break
+        ok[name] = good
+    done = {n for n in order if ok[n]}
+    while True:
+        changed = False
+        for name in reversed(order):
+            if name not in done or not absent.get(name):
+                continue
+            rec = records[name]
+            for c in dependants[name]:
+                if c in done:
+                    continue
+                wanted = plan.needs.get((c, name))
+                files = (
+                    set(rec.get("files", {}))
+                    if wanted is None
+                    else {f for w in wanted for f in _paths(rec.get("outputs", {}).get(w, []))}
+                )
+                if files & absent[name]:
+                    done.discard(name)
+                    changed = True
+                    break
+        # a stage that runs again makes what read it stale (not the data kinds: same data)
+        for name in order:
+            if name in done:
+                continue
+            if plan.stages[name].kind in BY_KEY and name in records:
+                continue
+            for c in dependants[name]:
+                if c in done:
+                    done.discard(c)
+                    changed = True
+        if not changed:
+            return done
+
+
+def prepare(
+    plan: Plan, redo_kinds: set[str] = frozenset(), store: Store | None = None
+) -> tuple[list[str], list[str]]:
+    """(stages done before, stages to run) in plan order (:func:`done_stages`, restoring from
+    ``store`` what the folders lack); writes every ``spec.json`` of the latter (removing their
+    old ``done.json``) and ``OUT/plan.json``. ``redo_kinds``: run the stages of these kinds
+    again."""
     plan.out.mkdir(parents=True, exist_ok=True)
     atomic_write(plan.out / "plan.json", json.dumps(plan.to_json(), indent=1))
+    records, absent = stage_records(plan, store, restore=True)
+    finished = done_stages(plan, records, absent, set(redo_kinds))
     done, todo = [], []
     for stage in plan:
         folder = plan.folder(stage.name)
-        if stage.kind not in redo_kinds and is_done(folder, plan.key(stage.name)):
+        if stage.name in finished:
             done.append(stage.name)
+            if store is not None and not store.has(plan, stage.name):
+                store.save(plan, stage.name)
             continue
         folder.mkdir(parents=True, exist_ok=True)
         atomic_write(folder / SPEC, json.dumps(plan.spec(stage.name), indent=1))
-        if stage.kind in redo_kinds:
-            (folder / DONE).unlink(missing_ok=True)
+        (folder / DONE).unlink(missing_ok=True)
         todo.append(stage.name)
     return done, todo
 
@@ -300,16 +415,20 @@ def run_plan(
     redo_kinds: set[str] = frozenset(),
     echo: Callable[[str], None] | None = print,
     poll_s: float = 1.0,
+    store: Store | None = None,
 ) -> RunSummary:
-    """Run every stage of ``plan`` that is not done (module docstring)."""
+    """Run every stage of ``plan`` that is not done (module docstring); ``store``: restore the
+    finished stages it holds first, save every stage into it as it finishes."""
     if launcher not in LAUNCHERS:
         raise ValueError(f"unknown launcher {launcher!r}; choose one of {', '.join(LAUNCHERS)}")
     if jobs < 1 or threads < 1:
         raise ValueError(f"--jobs and --threads must be >= 1, got {jobs} and {threads}")
     t0 = time.perf_counter()
-    done, todo = prepare(plan, redo_kinds)
+    done, todo = prepare(plan, redo_kinds, store)
     summary = RunSummary(skipped=list(done))
     view = ProgressView(plan, todo, jobs, echo)
+    if store is not None:
+        view.on_done = lambda name: store.save(plan, name)
     if not todo:
         view.line("every stage is done")
     elif launcher == "local":
@@ -537,7 +656,7 @@ def report_finished(plan: Plan, report_stage: str = "report") -> list[Path]:
     from topmos.reproduce.stages import StageContext, run_report
 
     stage = plan.stages[report_stage]
-    done = {n for n in stage.deps.values() if is_done(plan.folder(n), plan.key(n))}
+    done = {n for n in stage.deps.values() if has_record(plan.folder(n), plan.key(n))}
     if not done:
         return []
     cells, n_kept, n_all = partial_cells(stage.params.get("cells", {}), done)

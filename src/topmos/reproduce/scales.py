@@ -30,6 +30,31 @@ from topmos.reproduce.stages import StepSchedule
 #: the pre-training methods of the paper, and the fine-tuning initialisations (scratch first)
 METHODS = ("top", "also", "occ4d", "uno")
 INITS = ("scratch", *METHODS)
+
+
+@dataclass(frozen=True)
+class InitSpec:
+    """One row of the tables: how its encoder is initialised. ``method``: the pre-training
+    method whose export it fine-tunes (None: from scratch); ``pretrain``: settings of that
+    pre-training over the method's (``(key, value)`` pairs, e.g. TOP's ablation); ``finetune``:
+    settings of its fine-tuning runs over the cell's (e.g. other input features; a scratch row
+    with the same features pairs with it)."""
+
+    method: str | None
+    pretrain: tuple[tuple[str, Any], ...] = ()
+    finetune: tuple[tuple[str, Any], ...] = ()
+
+
+#: every initialisation a plan may name (rows of Tables 1-4 and the probe); a new variant is a
+#: new entry here, a label below and its name in a scale's ``inits``
+INIT_SPECS: dict[str, InitSpec] = {
+    "scratch": InitSpec(None),
+    "top": InitSpec("top"),
+    "also": InitSpec("also"),
+    "occ4d": InitSpec("occ4d"),
+    "uno": InitSpec("uno"),
+    "top_overlap": InitSpec("top", pretrain=(("pretext.use_recon", False),)),
+}
 #: display names, as the paper's tables
 LABELS = {
     "scratch": "No",
@@ -157,6 +182,19 @@ class Scale:
     bootstrap: int
     costs: UnitCosts
     workers_note: str = ""
+    #: the rows of Tables 1-3 and the probe (scratch first, the reference) and of Table 4
+    #: (the reference first)
+    inits: tuple[str, ...] = INITS
+    ablation_inits: tuple[str, ...] = ("top_overlap", "top")
+    #: distinct pre-training runs per method: cell seed ``s`` fine-tunes the encoder pre-trained
+    #: with seed ``s % pretrain_seeds`` (1: one encoder per method for every cell)
+    pretrain_seeds: int = 1
+    #: WorldConfig settings of the synthetic source and target streets (under ``--world``)
+    world: tuple[tuple[str, Any], ...] = ()
+
+    def with_seed_list(self, seeds: tuple[int, ...]) -> Scale:
+        """The scale with exactly ``seeds`` in every experiment."""
+        return replace(self, seeds=tuple(seeds), seeds_secondary=tuple(seeds))
 
     def with_seeds(self, n: int | None, base: int = 0) -> Scale:
         """The scale with ``n`` seeds per cell (None: unchanged), ``base``, ``base + 1``, ..."""

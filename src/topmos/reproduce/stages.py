@@ -234,7 +234,8 @@ def run_export(ctx: StageContext) -> StageResult:
 class StepSchedule:
     """The fine-tuning length of a scale: ``epochs`` passes over the labelled scans, but at least
     ``min_steps`` and at most ``max_steps`` optimiser steps, ``validations`` model-selection
-    validations spread over the run (the final state is always validated), and the learning rate
+    validations evenly spread over the steps (every ``ceil(steps / validations)`` steps, the
+    final state always validated: exactly ``validations`` at every fraction), and the learning rate
     decayed per step so that it ends at ``decay_to`` of its start whatever the run's length.
     ``None`` everywhere: the config's own epochs and decay (the paper scale)."""
 
@@ -268,7 +269,9 @@ class StepSchedule:
         train["epochs"] = epochs
         train["max_steps"] = steps
         if self.validations:
-            out["val_every_n_epochs"] = max(1, epochs // self.validations)
+            # every ceil(steps / validations) steps, the final state always: exactly
+            # ``validations`` validations whatever the fraction (epochs may be shorter or longer)
+            out["val_every_n_steps"] = max(1, math.ceil(steps / self.validations))
         if self.decay_to is not None:
             out.setdefault("optim", {}).update(
                 lr_decay_unit="step", lr_decay=float(self.decay_to ** (1.0 / steps))
@@ -338,6 +341,8 @@ def run_finetune_stage(ctx: StageContext) -> StageResult:
     }
     outputs["selection"] = "run/ckpt/selection.json"
     outputs["fewshot"] = "run/fewshot.json"
+    if (run_dir / "ckpt" / "last.ckpt").is_file():
+        outputs["last"] = "run/ckpt/last.ckpt"  # the final state (always validated last)
     return StageResult(
         outputs,
         {
@@ -408,7 +413,9 @@ def scan_records(
 
 def run_evaluate(ctx: StageContext) -> StageResult:
     """Test every checkpoint a fine-tuning run selected (one evaluation per distinct checkpoint;
-    a metric whose best is the same epoch as another's reuses it). MOS: ``metrics.json`` and the
+    a metric whose best is the same epoch as another's reuses it), and with ``"last"`` among
+    ``params["metrics"]`` the final state; the test scans drawn with ``params["sample_seed"]``
+    (None: the run's training seed) when ``params["max_scans"]`` limits them. MOS: ``metrics.json`` and the
     per-scan counts ``scans.npz`` (checked against the pooled report); semseg: ``metrics.json``."""
     from topmos.pipelines.evaluate import evaluate_checkpoint
 
@@ -419,11 +426,13 @@ def run_evaluate(ctx: StageContext) -> StageResult:
     outputs: dict[str, Any] = {}
     info: dict[str, Any] = {}
     seen: dict[tuple[int, int], str] = {}
+    history = ft["info"].get("history") or [{}]
     for metric in p["metrics"]:
-        if f"best_{metric}" not in ft["outputs"]:
+        source = "last" if metric == "last" else f"best_{metric}"
+        if source not in ft["outputs"]:
             info[metric] = None  # never selected (the metric was undefined on every validation)
             continue
-        sel = selection.get(metric, {})
+        sel = history[-1] if metric == "last" else selection.get(metric, {})
         where = (int(sel.get("epoch", -1)), int(sel.get("step", -1)))
         if where in seen and where != (-1, -1):
             outputs[metric] = outputs[seen[where]]
@@ -432,17 +441,19 @@ def run_evaluate(ctx: StageContext) -> StageResult:
         out = ctx.folder / f"best_{metric}"
         _fresh(out)
         ev = evaluate_checkpoint(
-            ctx.output("finetune", f"best_{metric}"),
+            ctx.output("finetune", source),
             data,
             split=p.get("split"),
             out_dir=out,
             write_predictions=p.get("task", "mos") == "mos",
             batch_size=int(p.get("batch_size", 1)),
             max_scans=p.get("max_scans"),
+            sample_seed=p.get("sample_seed"),
             progress=False,
         )
         entry: dict[str, Any] = {
             "report": ev.report.to_dict(),
+            "checkpoint": source,
             "num_scans": ev.num_scans,
             "split": ev.split,
             "seconds": ev.seconds,

@@ -326,7 +326,11 @@ def fit_mos(
         gradient_clip=o.gradient_clip,
         callbacks=[best_cb],
         extra_callbacks=extra_callbacks,
-        check_val_every_n_epoch=config.val_every_n_epochs,
+        **(
+            {"check_val_every_n_epoch": None, "val_check_interval": config.val_every_n_steps}
+            if config.val_every_n_steps
+            else {"check_val_every_n_epoch": config.val_every_n_epochs}
+        ),
         # a resumed run appends to metrics.csv (Lightning's CSVLogger would delete it)
         logger=AppendingCSVLogger(save_dir=run_dir, name="", version=""),
         enable_checkpointing=False,
