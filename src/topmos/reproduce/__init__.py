@@ -31,9 +31,9 @@ from topmos.reproduce.runner import (
     LAUNCHERS,
     RunSummary,
     SlurmOptions,
+    done_stages,
     publish,
     report_finished,
-    done_stages,
     run_plan,
     stage_records,
 )

@@ -42,15 +42,24 @@ from topmos.reproduce.dag import read_json
 from topmos.reproduce.stats import (
     ScanRecords,
     bootstrap_difference,
+    bootstrap_difference_sd,
     bootstrap_std,
     is_degenerate,
+    minimum_detectable_effect,
     paired_difference,
     significant_winner,
     summarize,
 )
 
-SELECTIONS = ("recall_obj", "iou_wo")
-SEL_LABEL = {"recall_obj": "Recall_obj", "iou_wo": "IoU_w/o", "miou": "mIoU"}
+SELECTIONS = ("recall_obj", "iou_wo", "last")
+SEL_LABEL = {"recall_obj": "Recall_obj", "iou_wo": "IoU_w/o", "miou": "mIoU", "last": "last"}
+#: how a column names its checkpoint
+SEL_PHRASE = {
+    "recall_obj": "best Recall_obj",
+    "iou_wo": "best IoU_w/o",
+    "miou": "best mIoU",
+    "last": "last checkpoint",
+}
 METRIC_LABEL = {
     "recall_obj": "Recall_obj",
     "iou_wo": "IoU_w/o",
@@ -58,12 +67,15 @@ METRIC_LABEL = {
     "pred_moving_share": "pred. moving",
     "miou": "mIoU",
 }
-#: (selection, metric) columns of the paper's MOS tables
+#: (selection, metric) columns of the paper's MOS tables, then the last checkpoint's (no
+#: selection: it cannot pick a degenerate epoch)
 MOS_COLUMNS = (
     ("recall_obj", "recall_obj"),
     ("recall_obj", "iou_wo"),
     ("iou_wo", "recall_obj"),
     ("iou_wo", "iou_wo"),
+    ("last", "recall_obj"),
+    ("last", "iou_wo"),
 )
 TITLES = {
     "table1": "Table 1: few-shot MOS on the nuScenes-like source",
@@ -162,12 +174,19 @@ class Column:
         out = d.to_dict()
         ra = [self.res.records(c, self.selection) for c in self.by_init[init]]
         rb = [self.res.records(c, self.selection) for c in self.by_init[ref]]
+        test_sd = math.nan
         if self.metric in ("recall_obj", "iou_wo", "iou") and all(ra) and all(rb) and ra:
             try:
                 point, lo, hi = bootstrap_difference(ra, rb, self.metric, n_boot)  # type: ignore[arg-type]
+                test_sd = bootstrap_difference_sd(ra, rb, self.metric, n_boot)  # type: ignore[arg-type]
             except ValueError:
                 point, lo, hi = math.nan, math.nan, math.nan
             out.update(bootstrap_point=point, bootstrap_low=lo, bootstrap_high=hi)
+        out["bootstrap_sd"] = test_sd
+        mde, half = minimum_detectable_effect(
+            d.std, d.n, test_sd if math.isfinite(test_sd) else 0.0
+        )
+        out["mde"], out["half_width"] = mde, half
         return out
 
 
@@ -183,6 +202,13 @@ def _fmt_diff(d: dict[str, Any], with_boot: bool = True) -> str:
         text += f" boot [{signed(v('bootstrap_low'))}, {signed(v('bootstrap_high'))}]"
     text += f", {d.get('positive', 0)}/{d.get('n', 0)} +"
     return text
+
+
+def _fmt_mde(d: dict[str, Any]) -> str:
+    mde, half = d.get("mde"), d.get("half_width")
+    if mde is None or not math.isfinite(mde):
+        return "-"
+    return f"{100 * mde:.1f} [±{100 * float(half):.1f}]"
 
 
 def _fmt_cell(values: Sequence[float], bold: bool) -> str:
@@ -214,13 +240,13 @@ def mos_section(res: Results, experiment: str, n_boot: int, paper_col: bool) -> 
     ref = REFERENCE[experiment]
     stats: dict[str, Any] = {}
     header = ["Data", "Pretrain"]
-    header += [f"{METRIC_LABEL[m]} (best {SEL_LABEL[s]})" for s, m in MOS_COLUMNS[:2]]
+    header += [f"{METRIC_LABEL[m]} ({SEL_PHRASE[s]})" for s, m in MOS_COLUMNS[:2]]
     header += ["pred. moving (best Recall_obj)"]
-    header += [f"{METRIC_LABEL[m]} (best {SEL_LABEL[s]})" for s, m in MOS_COLUMNS[2:]]
+    header += [f"{METRIC_LABEL[m]} ({SEL_PHRASE[s]})" for s, m in MOS_COLUMNS[2:]]
     ptab = PAPER_TABLE.get(experiment) if paper_col else None
     if ptab is not None:
         header += ["paper (R: Recall_obj, IoU_w/o; I: Recall_obj, IoU_w/o)"]
-    rows, diff_rows = [], []
+    rows, diff_rows, mde_rows = [], [], []
     noise: dict[str, list[float]] = {f"{s}/{m}": [] for s, m in MOS_COLUMNS}
     spread: dict[str, list[float]] = {f"{s}/{m}": [] for s, m in MOS_COLUMNS}
     true_share = math.nan
@@ -269,6 +295,10 @@ def mos_section(res: Results, experiment: str, n_boot: int, paper_col: bool) -> 
                     [f"{100 * f:g} %", res.label(init)]
                     + [_fmt_diff(diffs[f"{s}/{m}"]) for s, m in MOS_COLUMNS]
                 )
+                mde_rows.append(
+                    [f"{100 * f:g} %", res.label(init)]
+                    + [_fmt_mde(diffs[f"{s}/{m}"]) for s, m in MOS_COLUMNS]
+                )
             fstats[init] = entry
         fstats["winners"] = {f"{s}/{m}": w for (s, m), w in winners.items()}
         stats[f"{f:g}"] = fstats
@@ -294,7 +324,7 @@ def mos_section(res: Results, experiment: str, n_boot: int, paper_col: bool) -> 
                 [
                     "Data",
                     "Pretrain",
-                    *[f"Δ {METRIC_LABEL[m]} (best {SEL_LABEL[s]})" for s, m in MOS_COLUMNS],
+                    *[f"Δ {METRIC_LABEL[m]} ({SEL_PHRASE[s]})" for s, m in MOS_COLUMNS],
                 ],
                 diff_rows,
             )
@@ -304,6 +334,27 @@ def mos_section(res: Results, experiment: str, n_boot: int, paper_col: bool) -> 
             "Mean difference [95 % t-interval over seeds] boot [95 % bootstrap interval over "
             "test scans, models fixed], k/n +: seeds where the difference is positive."
         )
+        text += [
+            "",
+            f"Minimum detectable effect against {res.label(ref)} (points): the smallest true "
+            "paired difference this cell detects at 5 % (two-sided) with 80 % power, from its "
+            "measured spreads, and in brackets the 95 % half-width (an observed difference "
+            "beyond it excludes zero):",
+            "",
+            _md_table(
+                [
+                    "Data",
+                    "Pretrain",
+                    *[f"MDE {METRIC_LABEL[m]} ({SEL_PHRASE[s]})" for s, m in MOS_COLUMNS],
+                ],
+                mde_rows,
+            ),
+            "",
+            "MDE = (t_0.975 + t_0.80, n - 1 d.f.) x sqrt(s_d^2 / n + s_boot^2): s_d the s.d. "
+            "of the per-seed differences, n the seeds, s_boot the bootstrap s.d. of the mean "
+            "difference over the test scans (every seed is tested on the same scans, so their "
+            "noise does not average out over seeds).",
+        ]
     noise_row = []
     for k in noise:
         nb = float(np.median(noise[k])) if noise[k] else math.nan
@@ -313,7 +364,7 @@ def mos_section(res: Results, experiment: str, n_boot: int, paper_col: bool) -> 
         "",
         "Noise of one number: "
         + "; ".join(
-            f"{METRIC_LABEL[k.split('/')[1]]} (best {SEL_LABEL[k.split('/')[0]]}): test-set "
+            f"{METRIC_LABEL[k.split('/')[1]]} ({SEL_PHRASE[k.split('/')[0]]}): test-set "
             f"bootstrap s.d. {pct(nb)}, s.d. over seeds {pct(ns)}"
             for k, nb, ns in noise_row
         )
@@ -659,6 +710,18 @@ def write_report(ctx: Any) -> list[str]:
         )
     else:
         parts.append("Real datasets; the paper's numbers are in their own, labelled column.")
+    n_pre = int(p.get("pretrain_seeds", 1) or 1)
+    if any(c.get("init") != "scratch" for cs in res.cells.values() for c in cs):
+        parts += [
+            "",
+            "Pre-training: one encoder per method (pre-training seed 0 for every cell), so every "
+            "interval below holds for that encoder and says nothing about pre-training's own "
+            "randomness."
+            if n_pre == 1
+            else f"Pre-training: {n_pre} runs per method; the cell seed s fine-tunes the encoder "
+            f"pre-trained with seed s mod {n_pre}, so the intervals over seeds include "
+            "pre-training's randomness.",
+        ]
     if p.get("partial"):
         part = p["partial"]
         parts += [
@@ -768,6 +831,9 @@ def write_report(ctx: Any) -> list[str]:
             + "; ".join(
                 f"{time.strftime('%Y-%m-%d %H:%M', time.localtime(r['started']))}: jobs "
                 f"{r.get('jobs')}, threads {r.get('threads')}, {r.get('launcher')}, "
+                + (f"{r['cpu']}, " if r.get("cpu") else "")
+                + (f"commit {r['git']}, " if r.get("git") else "")
+                + (f"{len(r['ran'])} stages run, " if isinstance(r.get("ran"), list) else "")
                 + (f"{r['seconds'] / 60:.1f} min" if r.get("seconds") is not None else "this run")
                 for r in runs
             )
@@ -782,6 +848,8 @@ def write_report(ctx: Any) -> list[str]:
     )
     parts.append("")
     parts.append("Versions: " + ", ".join(f"{k} {v}" for k, v in vers.items()) + ".")
+    code_text, code_stats = code_section(ctx, runs)
+    parts += ["", code_text]
     if any(p.get("overrides", {}).values()):
         parts += [
             "",
@@ -819,6 +887,8 @@ def write_report(ctx: Any) -> list[str]:
         "versions": vers,
         "stage_keys": hashes,
         "overrides": p.get("overrides", {}),
+        "code_versions": code_stats,
+        "pretrain_seeds": p.get("pretrain_seeds", 1),
     }
     atomic_write(folder / "results.json", json.dumps(_clean(results), indent=1, allow_nan=False))
     rows = csv_rows(res)
@@ -830,6 +900,48 @@ def write_report(ctx: Any) -> list[str]:
     atomic_write(folder / "results.csv", buf.getvalue())
     names = [report, folder / "results.json", folder / "results.csv", *files]
     return [str(Path(f).relative_to(folder)) for f in names]
+
+
+def code_section(ctx: Any, runs: list[dict[str, Any]]) -> tuple[str, dict[str, Any]]:
+    """Every code version the report's stages ran with (the fingerprints of
+    :mod:`topmos.reproduce.code`, per stage kind), the commits of the runs, and the stages kept
+    across a code change (``--accept-code``)."""
+    by_kind: dict[str, dict[str, int]] = {}
+    for role in ctx.inputs:
+        rec = ctx.record(role)
+        code = rec.get("code") or "not recorded"
+        k = by_kind.setdefault(rec["kind"], {})
+        k[code] = k.get(code, 0) + 1
+    accepted: dict[str, Any] = {}
+    for r in runs:
+        accepted.update(r.get("accepted") or {})
+    commits = sorted({str(r["git"]) for r in runs if r.get("git")})
+    mixed = sorted(k for k, v in by_kind.items() if len(v) > 1)
+    rows = [
+        [kind, "; ".join(f"`{c}` ({n} stages)" for c, n in sorted(v.items()))]
+        for kind, v in sorted(by_kind.items())
+    ]
+    text = [
+        "Code versions (fingerprint of the source each stage kind runs, hashed into its "
+        "key): "
+        + (
+            "one per kind."
+            if not mixed
+            else f"**more than one for {', '.join(mixed)}** (a deliberate resume across a code "
+            "change; the stages kept from the older code are listed below)."
+        ),
+        "",
+        _md_table(["stage kind", "code fingerprints"], rows),
+    ]
+    if commits:
+        text += ["", "Commits of the runs: " + ", ".join(f"`{c}`" for c in commits) + "."]
+    if accepted:
+        text += [
+            "",
+            f"Kept across a code change ({len(accepted)} stages): "
+            + ", ".join(f"{n} (`{c}`)" for n, c in sorted(accepted.items())),
+        ]
+    return "\n".join(text), {"by_kind": by_kind, "commits": commits, "accepted": accepted}
 
 
 def _runs(ctx: Any) -> list[dict[str, Any]]:
@@ -857,7 +969,9 @@ def _fraction_figure(
     grid = res.grid(experiment)
     panels: dict[str, dict[str, dict[float, list[float]]]] = {}
     for s, m in MOS_COLUMNS:
-        title = f"{METRIC_LABEL[m]}, best-{SEL_LABEL[s]} checkpoint"
+        title = f"{METRIC_LABEL[m]}, {SEL_PHRASE[s]} checkpoint".replace(
+            "checkpoint checkpoint", "checkpoint"
+        )
         panels[title] = {}
         for f, by_init in grid.items():
             for init, cs in by_init.items():
@@ -870,7 +984,7 @@ def _bar_figure(res: Results, experiment: str, figdir: Path, plot: Callable[...,
     groups: dict[str, dict[str, list[float]]] = {}
     for f, by_init in grid.items():
         for s, m in MOS_COLUMNS:
-            name = f"{METRIC_LABEL[m]}\n(best {SEL_LABEL[s]})" + (
+            name = f"{METRIC_LABEL[m]}\n({SEL_PHRASE[s]})" + (
                 f", {100 * f:g} %" if len(grid) > 1 else ""
             )
             groups[name] = {i: [res.value(c, s, m) for c in cs] for i, cs in by_init.items()}

@@ -260,6 +260,18 @@ def bootstrap_difference(
         raise ValueError(f"paired records must align: {len(a)} vs {len(b)} seeds")
     if not a:
         return math.nan, math.nan, math.nan
+    d, point = _bootstrap_mean_differences(a, b, metric, n_boot, seed)
+    if len(d) == 0:
+        return point, math.nan, math.nan
+    tail = 100.0 * (1.0 - confidence) / 2.0
+    return point, float(np.percentile(d, tail)), float(np.percentile(d, 100.0 - tail))
+
+
+def _bootstrap_mean_differences(
+    a: Sequence[ScanRecords], b: Sequence[ScanRecords], metric: str, n_boot: int, seed: int
+) -> tuple[np.ndarray, float]:
+    """(n_boot,) mean over seeds of the resampled differences (finite ones), and the point
+    estimate (the mean of the unresampled differences)."""
     diffs, points = [], []
     for ra, rb in zip(a, b, strict=True):
         if ra.keys.shape != rb.keys.shape or not np.array_equal(ra.keys, rb.keys):
@@ -268,12 +280,54 @@ def bootstrap_difference(
         diffs.append(ra.metrics(w)[metric] - rb.metrics(w)[metric])
         points.append(float(ra.metrics()[metric] - rb.metrics()[metric]))
     d = np.mean(np.stack(diffs), axis=0)
-    d = d[np.isfinite(d)]
-    point = float(np.mean(points))
-    if len(d) == 0:
-        return point, math.nan, math.nan
-    tail = 100.0 * (1.0 - confidence) / 2.0
-    return point, float(np.percentile(d, tail)), float(np.percentile(d, 100.0 - tail))
+    return d[np.isfinite(d)], float(np.mean(points))
+
+
+def bootstrap_difference_sd(
+    a: Sequence[ScanRecords],
+    b: Sequence[ScanRecords],
+    metric: str,
+    n_boot: int = 1000,
+    seed: int = 0,
+) -> float:
+    """Standard deviation of the mean paired difference under resampling of the test scans
+    (the same draws for every seed: the part of the test split's noise that seeds do not
+    average out when all seeds are tested on the same scans)."""
+    if metric not in BOOTSTRAP_METRICS:
+        raise ValueError(f"unknown metric {metric!r}; one of {BOOTSTRAP_METRICS}")
+    if len(a) != len(b):
+        raise ValueError(f"paired records must align: {len(a)} vs {len(b)} seeds")
+    if not a:
+        return math.nan
+    d, _ = _bootstrap_mean_differences(a, b, metric, n_boot, seed)
+    return float(d.std(ddof=1)) if len(d) > 1 else math.nan
+
+
+def minimum_detectable_effect(
+    seed_sd: float,
+    n: int,
+    test_sd: float = 0.0,
+    alpha: float = 0.05,
+    power: float = 0.8,
+) -> tuple[float, float]:
+    """The smallest true paired difference a cell detects, and the half-width of its interval.
+
+    The mean paired difference over ``n`` seeds has the standard error
+    ``se = sqrt(seed_sd**2 / n + test_sd**2)``: ``seed_sd``, the s.d. of the per-seed
+    differences (training, subset and per-seed test noise), and ``test_sd``, the bootstrap s.d.
+    of the mean difference over the test scans (the test split's own noise, which seeds tested
+    on the same scans share; 0 to leave it out). A two-sided test at level ``alpha`` with
+    ``n - 1`` degrees of freedom then rejects zero with probability ``power`` when the true
+    difference is at least ``(t_{1 - alpha / 2} + t_{power}) * se`` (the first number); the
+    ``1 - alpha`` interval's half-width is ``t_{1 - alpha / 2} * se`` (the second: an observed
+    difference beyond it excludes zero). NaN for fewer than 2 seeds or an undefined spread.
+    """
+    if n < 2 or not math.isfinite(seed_sd) or not math.isfinite(test_sd):
+        return math.nan, math.nan
+    se = math.sqrt(seed_sd**2 / n + test_sd**2)
+    t_a = float(sps.t.ppf(1.0 - alpha / 2.0, n - 1))
+    t_b = float(sps.t.ppf(power, n - 1))
+    return (t_a + t_b) * se, t_a * se
 
 
 def bootstrap_std(records: ScanRecords, metric: str, n_boot: int = 1000, seed: int = 0) -> float:
