@@ -166,3 +166,43 @@ def test_degenerate_selection_flag() -> None:
     assert is_degenerate(0.35, 0.05)  # 7x the true share
     assert not is_degenerate(0.08, 0.05)
     assert not is_degenerate(float("nan"), 0.05)
+
+
+def test_minimum_detectable_effect_by_hand() -> None:
+    from topmos.reproduce.stats import minimum_detectable_effect
+
+    # 3 seeds, per-seed differences with s.d. 10 points, no test-split term:
+    # t_0.975(2) = 4.302653, t_0.80(2) = 1.060660 (Student-t tables)
+    mde, half = minimum_detectable_effect(0.10, 3)
+    assert half == pytest.approx(4.302653 * 0.10 / 3**0.5, rel=1e-5)
+    assert mde == pytest.approx((4.302653 + 1.060660) * 0.10 / 3**0.5, rel=1e-5)
+    # 4 seeds and the test split's shared noise (bootstrap s.d. 2 points of the mean difference):
+    # se = sqrt(0.1^2 / 4 + 0.02^2) = 0.0538516; t_0.975(3) = 3.182446, t_0.80(3) = 0.978472
+    mde, half = minimum_detectable_effect(0.10, 4, 0.02)
+    assert mde == pytest.approx((3.182446 + 0.978472) * 0.0538516, rel=1e-5)
+    assert half == pytest.approx(3.182446 * 0.0538516, rel=1e-5)
+    # more seeds shrink it; one seed cannot detect anything
+    assert minimum_detectable_effect(0.10, 20)[0] < minimum_detectable_effect(0.10, 10)[0] < mde
+    assert all(math.isnan(x) for x in minimum_detectable_effect(0.10, 1))
+
+
+def test_bootstrap_sd_of_the_mean_difference() -> None:
+    from topmos.reproduce.stats import bootstrap_difference_sd
+
+    rng = np.random.default_rng(3)
+
+    def records(tp: np.ndarray) -> ScanRecords:
+        s = len(tp)
+        conf = np.stack([tp, np.full(s, 5), np.full(s, 5), np.full(s, 100)], axis=1)
+        return ScanRecords(
+            np.array([f"q/{i}" for i in range(s)]), conf, conf, np.arange(s), tp + 5, tp
+        )
+
+    a = records(rng.integers(0, 20, 40))
+    # the same model on both sides: no difference under any resampling
+    assert bootstrap_difference_sd([a], [a], "iou_wo") == 0.0
+    b = records(rng.integers(0, 20, 40))
+    sd1 = bootstrap_difference_sd([a], [b], "iou_wo", n_boot=400)
+    # two seeds with the same pair: the mean of two identical resampled differences, same s.d.
+    assert bootstrap_difference_sd([a, a], [b, b], "iou_wo", n_boot=400) == pytest.approx(sd1)
+    assert 0.0 < sd1 < 0.2
