@@ -84,8 +84,9 @@ def reproduce_cmd(
     (--report-only: from what is finished so far, running nothing).
 
     Scales: smoke (every stage on tiny data, minutes), cpu (the synthetic benchmark sized for a
-    2-core machine: `all` about 3 h at --jobs 2 --threads 1), paper (real data with --nuscenes /
-    --kitti, the paper's settings; --dry-run prints the GPU hours given --step-times).
+    2-core machine, --dry-run prints its hours), paper (real data with --nuscenes / --kitti, the
+    paper's settings; --dry-run prints the GPU hours given --step-times). --store DIR keeps the
+    finished stages' small results in DIR (commit it) so that a run on a fresh machine resumes.
     """
     from topmos.config import ConfigError
     from topmos.config.base import read_yaml_mapping

@@ -8,6 +8,8 @@
 * :mod:`~topmos.reproduce.stats`, :mod:`~topmos.reproduce.cdf`: paired statistics, object sizes;
 * :mod:`~topmos.reproduce.report`: report.md, results.json, results.csv, figures;
 * :mod:`~topmos.reproduce.scales`: smoke / cpu / paper, and the cost model of the plan.
+* :mod:`~topmos.reproduce.code`: the code fingerprint of each stage kind (part of the keys);
+* :mod:`~topmos.reproduce.store`: the committed store a run resumes from on a fresh machine.
 
 :func:`reproduce` is the command's pipeline; :func:`describe_plan` its ``--dry-run``.
 """

@@ -1,8 +1,8 @@
 """The three scales of ``topmos reproduce``: sizes, schedules and the cost model behind the plan.
 
 * ``smoke``: every stage kind on tiny data (CI; minutes on 2 cores). Its numbers mean nothing.
-* ``cpu``: the synthetic benchmark sized by measurement for a 2-core machine (``all`` <= 3 h,
-  ``table1`` <= 90 min at ``--jobs 2 --threads 1``; docs/reproduce.md shows the derivation):
+* ``cpu``: the synthetic benchmark sized by measurement for a 2-core machine
+  (docs/reproduce.md shows the derivation, its cost and the effect it can see):
   a nuScenes-like source (32 beams) with far more unlabelled pre-training scenes than labelled
   ones, a KITTI-like transfer target with a reduced-column 64-beam sensor
   (``kitti-64-small``), >= 3 fine-tuning seeds per cell.
@@ -291,8 +291,8 @@ CPU = Scale(
         batch=2,
         lr=2e-3,
         pos_weight=10.0,
-        val_max_scans=8,
-        test_max_scans=40,
+        val_max_scans=24,
+        test_max_scans=None,
     ),
     transfer=FinetuneScale(
         "cpu-small",
@@ -300,7 +300,7 @@ CPU = Scale(
         batch=2,
         lr=2e-3,
         pos_weight=10.0,
-        val_max_scans=8,
+        val_max_scans=24,
         test_max_scans=30,
         overrides=(("data.window.stride", 5),),
     ),
@@ -309,8 +309,8 @@ CPU = Scale(
         StepSchedule(epochs=2, min_steps=60, max_steps=110, validations=4, decay_to=0.5),
         batch=2,
         lr=2e-3,
-        val_max_scans=8,
-        test_max_scans=40,
+        val_max_scans=24,
+        test_max_scans=None,
     ),
     probe=FinetuneScale(
         "cpu-small",
@@ -318,8 +318,8 @@ CPU = Scale(
         batch=2,
         lr=1e-2,
         pos_weight=10.0,
-        val_max_scans=8,
-        test_max_scans=40,
+        val_max_scans=24,
+        test_max_scans=None,
     ),
     seeds=(0, 1, 2),
     seeds_secondary=(0, 1, 2),
