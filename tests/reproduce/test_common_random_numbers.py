@@ -22,7 +22,7 @@ def test_the_configs_of_one_cell_and_seed_differ_only_in_the_init(tmp_path: Path
     plan, planner = build_plan(ReproduceOptions(expand(["table1"]), SMOKE, tmp_path))
     for seed in SMOKE.seeds:
         stages = [plan.stages[c["finetune"]] for c in planner.cells["table1"] if c["seed"] == seed]
-        stages = [s for s in stages if s.name.endswith("/f5/s%d" % seed)]
+        stages = [s for s in stages if s.name.endswith(f"/f5/s{seed}")]
         assert len(stages) == len(SMOKE.inits)
         assert all(s.params == stages[0].params for s in stages)  # subset, seeds, schedule
         assert {s.deps.get("init") for s in stages} == {
