@@ -138,21 +138,23 @@ class UnitCosts:
         return asdict(self)
 
 
-#: CPU costs measured here with `python benchmarks/reproduce_costs.py` (2-core Intel Xeon, CPU
-#: time of single-threaded stage processes, tiny plan, spconv engine; see docs/reproduce.md)
+#: CPU costs measured with `python benchmarks/reproduce_costs.py` on the 2-vCPU AMD EPYC VM
+#: (CPU time of single-threaded stage processes, tiny plan; the machine was shared, load 5-13:
+#: CPU time is robust to that, wall time is not; see docs/reproduce.md)
 CPU_COSTS = UnitCosts(
-    source="benchmarks/reproduce_costs.py, 2-core Intel Xeon (CPU time), cpu-small profile",
-    simulate_scan=0.03,
-    preprocess_keyframe=0.55,
-    pretrain_step={"top": 1.85, "also": 0.95, "occ4d": 1.55, "uno": 1.55},
-    pretrain_overhead=8.0,
-    finetune_step=1.2,
-    probe_step=0.5,
-    semseg_step=1.25,
-    finetune_overhead=10.0,
-    eval_scan=0.31,
-    eval_overhead=5.0,
-    read_scan=0.05,
+    source="benchmarks/reproduce_costs.py, 2-vCPU AMD EPYC (CPU time, machine shared, "
+    "2026-12-22), cpu-small profile",
+    simulate_scan=0.035,
+    preprocess_keyframe=0.61,
+    pretrain_step={"top": 2.82, "also": 0.29, "occ4d": 1.35, "uno": 1.84},
+    pretrain_overhead=9.4,
+    finetune_step=0.70,
+    probe_step=0.68,
+    semseg_step=1.15,
+    finetune_overhead=4.3,
+    eval_scan=0.098,
+    eval_overhead=3.7,
+    read_scan=0.072,
     report=30.0,
 )
 
@@ -321,8 +323,11 @@ CPU = Scale(
         val_max_scans=24,
         test_max_scans=None,
     ),
-    seeds=(0, 1, 2),
-    seeds_secondary=(0, 1, 2),
+    # 4 seeds where the headline is (Tables 1, 4), 5 for the rest; 3 pre-training runs per
+    # method (cell seed s reads the encoder of pre-training seed s % 3): sized in
+    # docs/reproduce.md to table1 <= 2.5 h and all <= 8 h at --jobs 2
+    seeds=(0, 1, 2, 3),
+    seeds_secondary=(0, 1, 2, 3, 4),
     fractions={
         "table1": (0.05, 0.1, 0.2, 0.5),
         "table2": (0.1, 0.2, 0.5),
@@ -334,6 +339,7 @@ CPU = Scale(
     },
     bootstrap=1000,
     costs=CPU_COSTS,
+    pretrain_seeds=3,
 )
 
 PAPER = Scale(
