@@ -1,8 +1,8 @@
 """The three scales of ``topmos reproduce``: sizes, schedules and the cost model behind the plan.
 
 * ``smoke``: every stage kind on tiny data (CI; minutes on 2 cores). Its numbers mean nothing.
-* ``cpu``: the synthetic benchmark sized by measurement for a 2-core machine (``all`` <= 3 h,
-  ``table1`` <= 90 min at ``--jobs 2 --threads 1``; docs/reproduce.md shows the derivation):
+* ``cpu``: the synthetic benchmark sized by measurement for a 2-core machine
+  (docs/reproduce.md shows the derivation, its cost and the effect it can see):
   a nuScenes-like source (32 beams) with far more unlabelled pre-training scenes than labelled
   ones, a KITTI-like transfer target with a reduced-column 64-beam sensor
   (``kitti-64-small``), >= 3 fine-tuning seeds per cell.
@@ -30,6 +30,31 @@ from topmos.reproduce.stages import StepSchedule
 #: the pre-training methods of the paper, and the fine-tuning initialisations (scratch first)
 METHODS = ("top", "also", "occ4d", "uno")
 INITS = ("scratch", *METHODS)
+
+
+@dataclass(frozen=True)
+class InitSpec:
+    """One row of the tables: how its encoder is initialised. ``method``: the pre-training
+    method whose export it fine-tunes (None: from scratch); ``pretrain``: settings of that
+    pre-training over the method's (``(key, value)`` pairs, e.g. TOP's ablation); ``finetune``:
+    settings of its fine-tuning runs over the cell's (e.g. other input features; a scratch row
+    with the same features pairs with it)."""
+
+    method: str | None
+    pretrain: tuple[tuple[str, Any], ...] = ()
+    finetune: tuple[tuple[str, Any], ...] = ()
+
+
+#: every initialisation a plan may name (rows of Tables 1-4 and the probe); a new variant is a
+#: new entry here, a label below and its name in a scale's ``inits``
+INIT_SPECS: dict[str, InitSpec] = {
+    "scratch": InitSpec(None),
+    "top": InitSpec("top"),
+    "also": InitSpec("also"),
+    "occ4d": InitSpec("occ4d"),
+    "uno": InitSpec("uno"),
+    "top_overlap": InitSpec("top", pretrain=(("pretext.use_recon", False),)),
+}
 #: display names, as the paper's tables
 LABELS = {
     "scratch": "No",
@@ -113,21 +138,23 @@ class UnitCosts:
         return asdict(self)
 
 
-#: CPU costs measured here with `python benchmarks/reproduce_costs.py` (2-core Intel Xeon, CPU
-#: time of single-threaded stage processes, tiny plan, spconv engine; see docs/reproduce.md)
+#: CPU costs measured with `python benchmarks/reproduce_costs.py` on the 2-vCPU AMD EPYC VM
+#: (CPU time of single-threaded stage processes, tiny plan; the machine was shared, load 5-13:
+#: CPU time is robust to that, wall time is not; see docs/reproduce.md)
 CPU_COSTS = UnitCosts(
-    source="benchmarks/reproduce_costs.py, 2-core Intel Xeon (CPU time), cpu-small profile",
-    simulate_scan=0.03,
-    preprocess_keyframe=0.55,
-    pretrain_step={"top": 1.85, "also": 0.95, "occ4d": 1.55, "uno": 1.55},
-    pretrain_overhead=8.0,
-    finetune_step=1.2,
-    probe_step=0.5,
-    semseg_step=1.25,
-    finetune_overhead=10.0,
-    eval_scan=0.31,
-    eval_overhead=5.0,
-    read_scan=0.05,
+    source="benchmarks/reproduce_costs.py, 2-vCPU AMD EPYC (CPU time, machine shared, "
+    "2026-12-22), cpu-small profile",
+    simulate_scan=0.035,
+    preprocess_keyframe=0.61,
+    pretrain_step={"top": 2.82, "also": 0.29, "occ4d": 1.35, "uno": 1.84},
+    pretrain_overhead=9.4,
+    finetune_step=0.70,
+    probe_step=0.68,
+    semseg_step=1.15,
+    finetune_overhead=4.3,
+    eval_scan=0.098,
+    eval_overhead=3.7,
+    read_scan=0.072,
     report=30.0,
 )
 
@@ -157,6 +184,19 @@ class Scale:
     bootstrap: int
     costs: UnitCosts
     workers_note: str = ""
+    #: the rows of Tables 1-3 and the probe (scratch first, the reference) and of Table 4
+    #: (the reference first)
+    inits: tuple[str, ...] = INITS
+    ablation_inits: tuple[str, ...] = ("top_overlap", "top")
+    #: distinct pre-training runs per method: cell seed ``s`` fine-tunes the encoder pre-trained
+    #: with seed ``s % pretrain_seeds`` (1: one encoder per method for every cell)
+    pretrain_seeds: int = 1
+    #: WorldConfig settings of the synthetic source and target streets (under ``--world``)
+    world: tuple[tuple[str, Any], ...] = ()
+
+    def with_seed_list(self, seeds: tuple[int, ...]) -> Scale:
+        """The scale with exactly ``seeds`` in every experiment."""
+        return replace(self, seeds=tuple(seeds), seeds_secondary=tuple(seeds))
 
     def with_seeds(self, n: int | None, base: int = 0) -> Scale:
         """The scale with ``n`` seeds per cell (None: unchanged), ``base``, ``base + 1``, ..."""
@@ -253,8 +293,8 @@ CPU = Scale(
         batch=2,
         lr=2e-3,
         pos_weight=10.0,
-        val_max_scans=8,
-        test_max_scans=40,
+        val_max_scans=24,
+        test_max_scans=None,
     ),
     transfer=FinetuneScale(
         "cpu-small",
@@ -262,7 +302,7 @@ CPU = Scale(
         batch=2,
         lr=2e-3,
         pos_weight=10.0,
-        val_max_scans=8,
+        val_max_scans=24,
         test_max_scans=30,
         overrides=(("data.window.stride", 5),),
     ),
@@ -271,8 +311,8 @@ CPU = Scale(
         StepSchedule(epochs=2, min_steps=60, max_steps=110, validations=4, decay_to=0.5),
         batch=2,
         lr=2e-3,
-        val_max_scans=8,
-        test_max_scans=40,
+        val_max_scans=24,
+        test_max_scans=None,
     ),
     probe=FinetuneScale(
         "cpu-small",
@@ -280,11 +320,14 @@ CPU = Scale(
         batch=2,
         lr=1e-2,
         pos_weight=10.0,
-        val_max_scans=8,
-        test_max_scans=40,
+        val_max_scans=24,
+        test_max_scans=None,
     ),
-    seeds=(0, 1, 2),
-    seeds_secondary=(0, 1, 2),
+    # 4 seeds where the headline is (Tables 1, 4), 5 for the rest; 3 pre-training runs per
+    # method (cell seed s reads the encoder of pre-training seed s % 3): sized in
+    # docs/reproduce.md to table1 <= 2.5 h and all <= 8 h at --jobs 2
+    seeds=(0, 1, 2, 3),
+    seeds_secondary=(0, 1, 2, 3, 4),
     fractions={
         "table1": (0.05, 0.1, 0.2, 0.5),
         "table2": (0.1, 0.2, 0.5),
@@ -296,6 +339,7 @@ CPU = Scale(
     },
     bootstrap=1000,
     costs=CPU_COSTS,
+    pretrain_seeds=3,
 )
 
 PAPER = Scale(
