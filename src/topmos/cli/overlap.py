@@ -246,4 +246,5 @@ def show_overlap_cmd(
         config=cfg,
         extent=extent,
     )
-    console().print(f"wrote {pic.path} ({pic.samples:,} samples)")
+    drawn = ", ".join(f"{k} {v:,}" for k, v in pic.drawn.items())
+    console().print(f"wrote {pic.path} ({pic.samples:,} samples; drawn: {drawn})")

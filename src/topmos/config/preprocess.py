@@ -8,7 +8,7 @@ from __future__ import annotations
 
 from typing import Literal
 
-from pydantic import Field
+from pydantic import Field, model_validator
 
 from topmos.config.window import Windowed
 
@@ -27,3 +27,31 @@ class PreprocessConfig(Windowed):
     # "unit normal vector") or "unnormalised" (its formula d_i x a/|a| as written, the TOP
     # authors' code; admits more pairs)
     coplanarity_normal: Literal["unit", "unnormalised"] = "unit"
+    # per-keyframe budget of stored samples (None: no budget). It is shared 1 : k_free :
+    # k_unknown (10 : 5 : 1 free : unknown : occupied with the paper's caps): at most
+    # B = floor(max_samples / (1 + k_free + k_unknown)) occupied samples, then the caps on what
+    # is kept; each class a seeded uniform subset (docs/overlap.md, "The sample budget")
+    max_samples: int | None = Field(None, ge=1)
+
+    @model_validator(mode="after")
+    def _budget_needs_caps(self) -> PreprocessConfig:
+        if self.max_samples is None:
+            return self
+        if self.k_free is None or self.k_unknown is None:
+            raise ValueError(
+                "max_samples (a per-keyframe sample budget) needs k_free and k_unknown "
+                "(the budget is shared in their ratios); set both or max_samples: null"
+            )
+        if self.max_samples < 1 + self.k_free + self.k_unknown:
+            raise ValueError(
+                f"max_samples {self.max_samples} < 1 + k_free + k_unknown "
+                f"({1 + self.k_free + self.k_unknown:g}): the budget holds no occupied sample"
+            )
+        return self
+
+    def occupied_budget(self) -> int | None:
+        """B: the most occupied samples an entry keeps (None: all)."""
+        if self.max_samples is None:
+            return None
+        assert self.k_free is not None and self.k_unknown is not None
+        return int(self.max_samples // (1.0 + self.k_free + self.k_unknown))

@@ -65,6 +65,7 @@ from dataclasses import dataclass, fields
 
 import numpy as np
 
+from topmos.geometry.bottomk import BottomK, Kept, priorities, slot_salt
 from topmos.jit import lazy_njit
 
 FREE, OCCUPIED, UNKNOWN = 0, 1, 2
@@ -78,6 +79,11 @@ WINDOW_SLACK = 1e-9  # rad added to every pencil-angle window (>> float64 angle 
 BOUND_SLACK = 1e-12  # added to sin(theta/2) when deriving the window (>> dot-product rounding)
 _ARCCOS_BAND = 1e-9  # |c - cos(theta)| below which alpha is computed with arccos itself
 _ANTIPARALLEL_M2 = 1e-6  # 1 - c^2 below this: |m|^2 and s_q from the cross product instead
+# splitmix64 constants of the free samples' priorities in the numba pass (bottomk.mix64)
+_GOLDEN, _MIX1, _MIX2 = (
+    np.uint64(c) for c in (0x9E3779B97F4A7C15, 0xBF58476D1CE4E5B9, 0x94D049BB133111EB)
+)
+_U27, _U30, _U31, _U32 = (np.uint64(c) for c in (27, 30, 31, 32))
 
 
 @dataclass
@@ -258,6 +264,52 @@ def coplanar_pairs(
     return i[order], j[order]
 
 
+def selected_overlap(
+    current_points: np.ndarray,
+    adjacent: list[tuple[np.ndarray, np.ndarray]],
+    beam_divergence: float,
+    caps: tuple[int | None, int | None, int | None],
+    salt: int,
+    lambda_occ: float = 0.9,
+    max_range: float = 100.0,
+    min_confidence: float = 0.1,
+    chunk_size: int = 1 << 20,
+    normal: str = "unit",
+) -> BottomK:
+    """The overlap samples of one current scan against several adjacent scans, each class
+    reduced on the fly to its samples of lowest priority (:mod:`topmos.geometry.bottomk`).
+
+    adjacent: ``(points (M, 3), origin (3,))`` per slot, in the current frame (as
+    :func:`temporal_overlap`). caps: the most free / occupied / unknown samples that will be
+    taken (``None``: all). salt: the priorities' salt (:func:`~topmos.geometry.bottomk.keyframe_salt`).
+    Returns the :class:`~topmos.geometry.bottomk.BottomK`: ``seen`` holds the class counts of
+    every sample (those of :func:`temporal_overlap` over all slots), ``take(cls, k)`` the ``k``
+    of lowest priority, whose values are those :func:`temporal_overlap` gives (same arithmetic).
+    Free scenario-1 samples, the bulk of them, are never all held: the numba pass compares
+    their priorities with the sampler's threshold.
+    """
+    _check_normal(normal)
+    if not 0.0 < lambda_occ <= 1.0 or not 0.0 < min_confidence <= 1.0 or not max_range > 0:
+        raise ValueError(
+            f"selected_overlap: lambda_occ ({lambda_occ}) and min_confidence ({min_confidence}) "
+            f"must be in (0, 1], max_range ({max_range}) > 0"
+        )
+    if chunk_size < 1:
+        raise ValueError(f"selected_overlap: chunk_size must be >= 1, got {chunk_size}")
+    sampler = BottomK(caps)
+    labeller = _Labeller(lambda_occ, max_range, min_confidence)
+    for slot, (points, origin) in enumerate(adjacent):
+        b, theta = _prepare(current_points, points, origin, beam_divergence)
+        if b is None:
+            continue
+        select = _Selection(sampler, salt, slot)
+        if np.linalg.norm(b.a) < STATIC_BASELINE:
+            select.offer(_static_samples(b, theta, labeller, chunk_size))
+        else:
+            _moving_samples(b, theta, labeller, chunk_size, normal=normal, select=select)
+    return sampler
+
+
 def _prepare(
     current_points: np.ndarray,
     adjacent_points: np.ndarray,
@@ -382,11 +434,15 @@ def _scenario2_samples(
     i2r, j2r = i2[rows], j2[rows]
     u = s * c2[rows] - A_j[j2r]
     keep, label, w = labeller(s, u, b.r_j[j2r])
+    # rank: the sample's place in distance order among the pair's samples that are kept
+    kept = np.zeros(cand.shape, np.int8)
+    kept[rows[keep], cols[keep]] = 1
+    rank = np.cumsum(kept, axis=1, dtype=np.int8)[rows[keep], cols[keep]] - 1
     parts.append(
         (
             b.idx_i[i2r[keep]],
             b.idx_j[j2r[keep]],
-            cols[keep].astype(np.int8),
+            rank.astype(np.int8),
             s[keep],
             label[keep],
             w[keep],
@@ -404,7 +460,12 @@ def _check_normal(normal: str) -> None:
 
 
 def _unnormalised_groups(
-    b: _Beams, theta: float, labeller: _Labeller, chunk_size: int, pairs_only: bool
+    b: _Beams,
+    theta: float,
+    labeller: _Labeller,
+    chunk_size: int,
+    pairs_only: bool,
+    select: _Selection | None = None,
 ) -> list[_Part]:
     """The literal normal ``d_i x a/|a|`` (length ``rho_i``): the pencil window widens by
     ``1/rho_i``, so current beams with ``rho_i`` in ``(2^-(g+1), 2^-g]`` are searched together
@@ -417,7 +478,7 @@ def _unnormalised_groups(
         sub = _Beams(b.d_i[sel], b.r_i[sel], b.idx_i[sel], b.d_j, b.r_j, b.p_j, b.idx_j, b.a)
         floor = 0.5 ** (g + 1) * (1.0 - 1e-9)  # below every rho of the group, with slack
         parts += _moving_samples(
-            sub, theta, labeller, chunk_size, pairs_only, "unnormalised", floor
+            sub, theta, labeller, chunk_size, pairs_only, "unnormalised", floor, select
         )
     return parts
 
@@ -430,9 +491,12 @@ def _moving_samples(
     pairs_only: bool = False,
     normal: str = "unit",
     rho_floor: float | None = None,
+    select: _Selection | None = None,
 ) -> list[_Part]:
+    """The samples (parts) of a moving sensor's scan pair; ``select``: offered to its sampler
+    chunk by chunk instead (nothing returned)."""
     if normal == "unnormalised" and rho_floor is None:
-        return _unnormalised_groups(b, theta, labeller, chunk_size, pairs_only)
+        return _unnormalised_groups(b, theta, labeller, chunk_size, pairs_only, select)
     a = b.a
     a_norm = float(np.linalg.norm(a))
     a_hat = a / a_norm
@@ -457,6 +521,12 @@ def _moving_samples(
     al_j, x_j, y_j = b.d_j @ a_hat, b.d_j @ e1, b.d_j @ e2
     rho_j = np.hypot(x_j, y_j)
     psi_j = np.mod(np.arctan2(y_j, x_j) - np.pi / 2.0, np.pi)
+    if select is not None:
+        # adjacent beams in pencil order: consecutive windows overlap and stay in cache. Only
+        # when selecting, whose result does not depend on the order the samples are found in.
+        by = np.argsort(psi_j, kind="stable")
+        al_j, x_j, y_j, rho_j, psi_j = (v[by] for v in (al_j, x_j, y_j, rho_j, psi_j))
+        b = _Beams(b.d_i, b.r_i, b.idx_i, b.d_j[by], b.r_j[by], b.p_j[by], b.idx_j[by], b.a)
     with np.errstate(divide="ignore"):
         # unnormalised normal: |n_i . d_j| = rho_i rho_j |sin|, rho_i >= rho_floor in the group
         ratio = np.minimum(1.0, (sin_half + BOUND_SLACK) / (rho_j * (rho_floor or 1.0)))
@@ -470,24 +540,43 @@ def _moving_samples(
     # Per-beam quantities as contiguous 1-D arrays (fast takes); current ones in pencil order,
     # tiled three times to match psi_ext.
     cur_ext = np.tile(cur_sorted, 3)
-    ue, ve, ale = (np.tile(x[cur_sorted], 3) for x in (u_i, v_i, al_i))
     # |n_i . d_j| <= sin(theta/2), times rho_i for the unit normal; the literal one has |n_i| = rho_i
     tol_i = sin_half * rho_i[cur_sorted] if normal == "unit" else np.full(N, sin_half)
-    tol_e = np.tile(tol_i, 3)
+    # one row per extended current beam (u, v, tolerance, al): a candidate reads one cache line
+    cur = np.tile(np.stack([u_i[cur_sorted], v_i[cur_sorted], tol_i, al_i[cur_sorted]], 1), (3, 1))
     cos_t = np.cos(theta)
     rmax = labeller.rmax
     w_cut = -np.log(labeller.wmin) + 1e-9  # w >= wmin <=> u - r_j <= -ln(wmin), with slack
 
     chunks = _chunks(counts, chunk_size)
     cap = max(int(counts[j0:j1].sum()) for j0, j1 in chunks)
-    bufs = _ChunkBuffers(cap)
+    bufs = _ChunkBuffers(cap, free=select is not None)
     d_i, d_j = np.ascontiguousarray(b.d_i), np.ascontiguousarray(b.d_j)
+    idx_i, idx_j = np.ascontiguousarray(b.idx_i, np.int64), np.ascontiguousarray(b.idx_j, np.int64)
+    salt0 = np.uint64(0) if select is None else select.salt0
     parts: list[_Part] = []
     for j0, j1 in chunks:
-        n1, n2 = _moving_chunk(
-            lo, hi, j0, j1, x_j, y_j, al_j, b.r_j, ue, ve, ale, tol_e, cur_ext, d_i, d_j,
+        free_thr = np.uint64(0) if select is None else select.sampler.threshold[FREE]
+        n1, n2, nf, n_free = _moving_chunk(
+            lo, hi, j0, j1, x_j, y_j, al_j, b.r_j, cur, cur_ext, d_i, d_j,
             a, a_norm, cos_t, theta, rmax, w_cut, pairs_only, *bufs.arrays,
+            select is not None, free_thr, salt0, idx_i, idx_j, *bufs.free_arrays,
         )  # fmt: skip
+        if select is not None:  # the free scenario-1 samples, counted and pre-selected
+            select.sampler.count(FREE, n_free)
+            fi = bufs.fi[:nf]
+            select.sampler.offer(
+                FREE,
+                Kept(
+                    bufs.fp[:nf].copy(),
+                    np.full(nf, select.slot, np.uint8),
+                    b.idx_i.take(fi).astype(np.int32),
+                    b.idx_j.take(bufs.fj[:nf]).astype(np.int32),
+                    bufs.fs[:nf].astype(np.float32),
+                    np.ones(nf, np.float32),
+                ),
+                counted=True,
+            )
         if pairs_only:
             parts.append((b.idx_i[bufs.i[:n1]], b.idx_j[bufs.j[:n1]]))  # type: ignore[arg-type]
             continue
@@ -509,28 +598,72 @@ def _moving_samples(
         # scenario 2 pairs were written from the end of the buffers: reverse to candidate order
         i2, j2, c2 = (x[n2:][::-1].copy() for x in (bufs.i, bufs.j, bufs.s))
         parts += _scenario2_samples(b, i2, j2, c2, theta, labeller, static=False)
+        if select is not None:
+            select.offer(parts)
+            parts = []
     return parts
 
 
 class _ChunkBuffers:
     """Output buffers of :func:`_moving_chunk`, reused by every chunk of one scan pair."""
 
-    def __init__(self, cap: int) -> None:
+    def __init__(self, cap: int, free: bool = False) -> None:
         self.i = np.empty(cap, np.int64)  # current beam (index into the _Beams arrays)
         self.j = np.empty(cap, np.int64)  # adjacent beam
         self.s = np.empty(cap)  # scenario 1: distance s; scenario 2: d_i . d_j
         self.u = np.empty(cap)  # scenario 1: distance along the adjacent beam
         self.r = np.empty(cap)  # scenario 1: r_j
+        nf = cap if free else 1  # selection: free scenario-1 samples below the threshold
+        self.fi, self.fj = np.empty(nf, np.int64), np.empty(nf, np.int64)
+        self.fs, self.fp = np.empty(nf), np.empty(nf, np.uint64)
 
     @property
     def arrays(self) -> tuple[np.ndarray, ...]:
         return self.i, self.j, self.s, self.u, self.r
 
+    @property
+    def free_arrays(self) -> tuple[np.ndarray, ...]:
+        return self.fi, self.fj, self.fs, self.fp
+
+
+@dataclass
+class _Selection:
+    """Where the samples of one adjacent scan go when they are selected on the fly."""
+
+    sampler: BottomK
+    salt: int
+    slot: int
+
+    def __post_init__(self) -> None:
+        self.salt0 = np.uint64(slot_salt(self.salt, self.slot, 0))
+
+    def offer(self, parts: list[_Part]) -> None:
+        """Offer finished samples (any class, scenario) to the sampler, by class."""
+        for bi, aj, rank, s, label, w, _ in parts:
+            if not len(bi):
+                continue
+            prio = priorities(self.salt, self.slot, bi, aj, rank.astype(np.uint64))
+            for cls in (FREE, OCCUPIED, UNKNOWN):
+                k = np.flatnonzero(label == cls)
+                if len(k):
+                    self.sampler.offer(
+                        cls,
+                        Kept(
+                            prio[k],
+                            np.full(len(k), self.slot, np.uint8),
+                            bi[k].astype(np.int32),
+                            aj[k].astype(np.int32),
+                            s[k].astype(np.float32),
+                            w[k].astype(np.float32),
+                        ),
+                    )
+
 
 @lazy_njit(cache=True, nogil=True, error_model="numpy")
 def _moving_chunk(
-    lo, hi, j0, j1, x_j, y_j, al_j, r_j, ue, ve, ale, tol_e, cur_ext, d_i, d_j,
+    lo, hi, j0, j1, x_j, y_j, al_j, r_j, cur, cur_ext, d_i, d_j,
     a, a_norm, cos_t, theta, rmax, w_cut, pairs_only, out_i, out_j, out_s, out_u, out_r,
+    select, free_thr, salt0, idx_i, idx_j, out_fi, out_fj, out_fs, out_fp,
 ):  # fmt: skip
     """Candidates of adjacent beams ``j0 .. j1 - 1``: exact coplanarity test, then scenario 1
     arithmetic and the pre-selection (in the same floating-point operations as the formulas in
@@ -539,23 +672,31 @@ def _moving_chunk(
     Writes the pre-selected scenario-1 samples (current beam, adjacent beam, s, u, r_j) to the
     front of the buffers and the scenario-2 pairs (current beam, adjacent beam, d_i . d_j) to the
     back, both in candidate order (the back one reversed); ``pairs_only``: the coplanar pairs to
-    the front. Returns (number at the front, first index used at the back).
+    the front. ``select``: the scenario-1 samples that are kept and free (the exact filters and
+    label of :class:`_Labeller`, which for ``u < r_j`` need no ``exp``: ``w = 1``) are counted
+    and not written to the front; those whose priority (:mod:`topmos.geometry.bottomk`, from
+    ``salt0`` and the scans' row indices ``idx_i`` / ``idx_j``) is below ``free_thr`` go to the
+    free buffers (current beam, adjacent beam, s, priority).
+    Returns (number at the front, first index used at the back, number in the free buffers,
+    free samples counted).
     """
     n1 = 0
     n2 = out_i.shape[0]
+    nf = 0
+    n_free = 0
     for j in range(j0, j1):
         gx, gy, ga, rj = x_j[j], y_j[j], al_j[j], r_j[j]
         aj = a_norm * ga  # a . d_j
         for pos in range(lo[j], hi[j]):
-            ui, vi = ue[pos], ve[pos]
-            if not abs(vi * gx - ui * gy) <= tol_e[pos]:  # the exact test, every candidate
+            ui, vi = cur[pos, 0], cur[pos, 1]
+            if not abs(vi * gx - ui * gy) <= cur[pos, 2]:  # the exact test, every candidate
                 continue
             ci = cur_ext[pos]
             if pairs_only:
                 out_i[n1], out_j[n1] = ci, j
                 n1 += 1
                 continue
-            ai = ale[pos]
+            ai = cur[pos, 3]
             c = ai * ga + ui * gx + vi * gy  # d_i . d_j
             sc1 = c < cos_t  # alpha > theta, with arccos itself near the boundary
             if abs(c - cos_t) < _ARCCOS_BAND:
@@ -588,9 +729,21 @@ def _moving_chunk(
                 if m2a <= DEGENERATE_M2:
                     s = np.nan  # parallel centre lines: skipped
                 u = s * c - aj
+            # selection (``select``): the kept free samples, without branches (unpredictable)
+            isfree = select & keep & (s >= 0.0) & (s <= rmax) & (u >= 0.0) & (u <= rmax)
+            isfree = isfree & (u - rj < 0.0)
+            if select:  # loop-invariant
+                z = salt0 ^ ((np.uint64(idx_i[ci]) << _U32) | np.uint64(idx_j[j]))
+                z = z + _GOLDEN  # splitmix64, as bottomk.mix64
+                z = (z ^ (z >> _U30)) * _MIX1
+                z = (z ^ (z >> _U27)) * _MIX2
+                z = z ^ (z >> _U31)
+                out_fi[nf], out_fj[nf], out_fs[nf], out_fp[nf] = ci, j, s, z
+                nf += isfree & (z < free_thr)
+                n_free += isfree
             out_i[n1], out_j[n1], out_s[n1], out_u[n1], out_r[n1] = ci, j, s, u, rj
-            n1 += keep
-    return n1, n2
+            n1 += keep & (not isfree)
+    return n1, n2, nf, n_free
 
 
 def _static_samples(

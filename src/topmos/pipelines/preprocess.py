@@ -134,10 +134,11 @@ def verify_cache(cache_path: str | Path, data: DatasetSelection | None = None) -
 
 @dataclass
 class OverlapPicture:
-    """A written overlap picture and how many samples it shows."""
+    """A written overlap picture and how many samples it shows (per class: ``drawn``)."""
 
     path: Path
     samples: int
+    drawn: dict[str, int]
 
 
 def show_overlap(
@@ -194,9 +195,9 @@ def show_overlap(
         f"{k} <= {v:g} x occupied" for k, v in (("free", config.k_free), ("unknown", config.k_unknown))
         if v is not None
     )  # fmt: skip
-    what += f"\nsamples as stored, after capping ({capped or 'no cap'})"
+    what += f"\nsamples as stored, after capping ({capped or 'no cap'}); drawn stratified by class"
     pos = entry.positions(sample.current.points)[keep]
-    path = plot_overlap_bev(
+    path, drawn = plot_overlap_bev(
         sample.current.points, pos, entry.label[keep], out, origins, extent, title=what
     )
-    return OverlapPicture(path, int(keep.sum()))
+    return OverlapPicture(path, int(keep.sum()), drawn)

@@ -22,7 +22,8 @@ interrupted and resumed run gives a byte-identical cache.
 Keying: every setting that changes an entry (:func:`entry_settings`: ``beam_divergence``
 actually used, ``lambda_occ``, ``max_range``, ``min_confidence``, ``k_free``, ``k_unknown``,
 ``seed``, the window's ``n_past``, ``n_future``, ``stride``, ``crop``, ``min_range``, ``ego_box``,
-``coplanarity_normal`` and the format version) goes into a hash stored in every entry.
+``coplanarity_normal``, the sample budget ``max_samples`` and the format version) goes into a
+hash stored in every entry.
 ``window.n_input`` and ``window.full_window`` only choose which keyframes are processed and are not
 part of the key. Settings added after format 1 enter the key only when they differ from what every
 earlier cache was computed with (:data:`LATER_KEYED`), so caches built before stay valid.
@@ -59,7 +60,7 @@ class CacheError(UserError):
 
 #: settings keyed since format 1 -> the value every cache of before was computed with (a cache
 #: key leaves them out at that value, so those caches stay valid)
-LATER_KEYED: dict[str, Any] = {"ego_box": None, "coplanarity_normal": "unit"}
+LATER_KEYED: dict[str, Any] = {"ego_box": None, "coplanarity_normal": "unit", "max_samples": None}
 
 
 def entry_settings(config: PreprocessConfig, beam_divergence: float) -> dict[str, Any]:
