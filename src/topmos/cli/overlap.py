@@ -12,6 +12,7 @@ from topmos.cli.app import app, config_message, console, reader_options, typed, 
 from topmos.config import Box, PreprocessConfig, build
 
 _D = PreprocessConfig()  # the defaults shown in --help (the paper profile's)
+_PAPER_BUDGET = build("preprocess", "paper").max_samples  # the profile sets the budget
 _CROP = (
     ",".join(f"{v:g}" for pair in _D.window.crop.pairs for v in pair) if _D.window.crop else "none"
 )
@@ -26,6 +27,18 @@ def _ratio(value: str, name: str) -> float | None:
         usage(f"{name}: expected a number or 'all', got {value!r}")
     if v < 0:
         usage(f"{name}: must be >= 0, got {v}")
+    return v
+
+
+def _budget(value: str) -> int | None:
+    if value.strip().lower() in ("none", "all"):
+        return None
+    try:
+        v = int(value.replace("_", ""))
+    except ValueError:
+        usage(f"--max-samples: expected a whole number or 'none', got {value!r}")
+    if v < 1:
+        usage(f"--max-samples: must be >= 1, got {v}")
     return v
 
 
@@ -82,6 +95,12 @@ def preprocess_cmd(
     ),
     k_unknown: str | None = typer.Option(
         None, "--k-unknown", help=f"same for unknown samples (default {_D.k_unknown:g})"
+    ),
+    max_samples: str | None = typer.Option(
+        None,
+        "--max-samples",
+        help="per-keyframe budget of stored samples, shared 1 : k-free : k-unknown "
+        f"(occupied : free : unknown), or 'none' (default {_PAPER_BUDGET})",
     ),
     seed: int | None = typer.Option(
         None, "--seed", help=f"seed of the capping subsets (default {_D.seed})"
@@ -154,6 +173,8 @@ def preprocess_cmd(
         items.append(("k_free", _ratio(k_free, "--k-free")))
     if k_unknown is not None:
         items.append(("k_unknown", _ratio(k_unknown, "--k-unknown")))
+    if max_samples is not None:
+        items.append(("max_samples", _budget(max_samples)))
     items += typed(
         window__n_past=n_past,
         window__n_future=n_future,
