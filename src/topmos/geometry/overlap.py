@@ -552,7 +552,11 @@ def _moving_samples(
     cap = max(int(counts[j0:j1].sum()) for j0, j1 in chunks)
     bufs = _ChunkBuffers(cap, free=select is not None)
     d_i, d_j = np.ascontiguousarray(b.d_i), np.ascontiguousarray(b.d_j)
-    idx_i, idx_j = np.ascontiguousarray(b.idx_i, np.int64), np.ascontiguousarray(b.idx_j, np.int64)
+    idx_j = np.ascontiguousarray(b.idx_j, np.int64)
+    # the current row index of each extended beam, shifted into the priority key's high half
+    key_e = (
+        b.idx_i[cur_ext].astype(np.uint64) << np.uint64(32) if select else np.zeros(1, np.uint64)
+    )
     salt0 = np.uint64(0) if select is None else select.salt0
     parts: list[_Part] = []
     for j0, j1 in chunks:
@@ -560,7 +564,7 @@ def _moving_samples(
         n1, n2, nf, n_free = _moving_chunk(
             lo, hi, j0, j1, x_j, y_j, al_j, b.r_j, cur, cur_ext, d_i, d_j,
             a, a_norm, cos_t, theta, rmax, w_cut, pairs_only, *bufs.arrays,
-            select is not None, free_thr, salt0, idx_i, idx_j, *bufs.free_arrays,
+            select is not None, free_thr, salt0, key_e, idx_j, *bufs.free_arrays,
         )  # fmt: skip
         if select is not None:  # the free scenario-1 samples, counted and pre-selected
             select.sampler.count(FREE, n_free)
@@ -663,7 +667,7 @@ class _Selection:
 def _moving_chunk(
     lo, hi, j0, j1, x_j, y_j, al_j, r_j, cur, cur_ext, d_i, d_j,
     a, a_norm, cos_t, theta, rmax, w_cut, pairs_only, out_i, out_j, out_s, out_u, out_r,
-    select, free_thr, salt0, idx_i, idx_j, out_fi, out_fj, out_fs, out_fp,
+    select, free_thr, salt0, key_e, idx_j, out_fi, out_fj, out_fs, out_fp,
 ):  # fmt: skip
     """Candidates of adjacent beams ``j0 .. j1 - 1``: exact coplanarity test, then scenario 1
     arithmetic and the pre-selection (in the same floating-point operations as the formulas in
@@ -675,7 +679,7 @@ def _moving_chunk(
     the front. ``select``: the scenario-1 samples that are kept and free (the exact filters and
     label of :class:`_Labeller`, which for ``u < r_j`` need no ``exp``: ``w = 1``) are counted
     and not written to the front; those whose priority (:mod:`topmos.geometry.bottomk`, from
-    ``salt0`` and the scans' row indices ``idx_i`` / ``idx_j``) is below ``free_thr`` go to the
+    ``salt0``, the current rows ``key_e`` (shifted left 32 bits) and the adjacent ones ``idx_j``) is below ``free_thr`` go to the
     free buffers (current beam, adjacent beam, s, priority).
     Returns (number at the front, first index used at the back, number in the free buffers,
     free samples counted).
@@ -687,6 +691,7 @@ def _moving_chunk(
     for j in range(j0, j1):
         gx, gy, ga, rj = x_j[j], y_j[j], al_j[j], r_j[j]
         aj = a_norm * ga  # a . d_j
+        kj = np.uint64(idx_j[j])
         for pos in range(lo[j], hi[j]):
             ui, vi = cur[pos, 0], cur[pos, 1]
             if not abs(vi * gx - ui * gy) <= cur[pos, 2]:  # the exact test, every candidate
@@ -729,20 +734,27 @@ def _moving_chunk(
                 if m2a <= DEGENERATE_M2:
                     s = np.nan  # parallel centre lines: skipped
                 u = s * c - aj
-            # selection (``select``): the kept free samples, without branches (unpredictable)
-            isfree = select & keep & (s >= 0.0) & (s <= rmax) & (u >= 0.0) & (u <= rmax)
-            isfree = isfree & (u - rj < 0.0)
-            if select:  # loop-invariant
-                z = salt0 ^ ((np.uint64(idx_i[ci]) << _U32) | np.uint64(idx_j[j]))
-                z = z + _GOLDEN  # splitmix64, as bottomk.mix64
-                z = (z ^ (z >> _U30)) * _MIX1
-                z = (z ^ (z >> _U27)) * _MIX2
-                z = z ^ (z >> _U31)
+            if not select:
+                out_i[n1], out_j[n1], out_s[n1], out_u[n1], out_r[n1] = ci, j, s, u, rj
+                n1 += keep
+                continue
+            # selection: the kept free samples (most of what is kept) are counted, and written
+            # only when their priority is below the threshold (rare once it has fallen); the
+            # other kept ones (a few per cent of the pairs) go to the front. No unpredictable
+            # branch and no store for the pairs that are not kept.
+            isfree = keep & (s >= 0.0) & (s <= rmax) & (u >= 0.0) & (u <= rmax) & (u - rj < 0.0)
+            z = salt0 ^ (key_e[pos] | kj)
+            z = z + _GOLDEN  # splitmix64, as bottomk.mix64
+            z = (z ^ (z >> _U30)) * _MIX1
+            z = (z ^ (z >> _U27)) * _MIX2
+            z = z ^ (z >> _U31)
+            n_free += isfree
+            if isfree and z < free_thr:
                 out_fi[nf], out_fj[nf], out_fs[nf], out_fp[nf] = ci, j, s, z
-                nf += isfree & (z < free_thr)
-                n_free += isfree
-            out_i[n1], out_j[n1], out_s[n1], out_u[n1], out_r[n1] = ci, j, s, u, rj
-            n1 += keep & (not isfree)
+                nf += 1
+            if keep and not isfree:
+                out_i[n1], out_j[n1], out_s[n1], out_u[n1], out_r[n1] = ci, j, s, u, rj
+                n1 += 1
     return n1, n2, nf, n_free
 
 
