@@ -91,7 +91,8 @@ def preprocess_cmd(
     k_free: str | None = typer.Option(
         None,
         "--k-free",
-        help=f"keep <= K x occupied free samples, or 'all' (default {_D.k_free:g})",
+        help=f"keep <= K x occupied free samples, or 'all' (then no --max-samples budget) "
+        f"(default {_D.k_free:g})",
     ),
     k_unknown: str | None = typer.Option(
         None, "--k-unknown", help=f"same for unknown samples (default {_D.k_unknown:g})"
@@ -175,6 +176,8 @@ def preprocess_cmd(
         items.append(("k_unknown", _ratio(k_unknown, "--k-unknown")))
     if max_samples is not None:
         items.append(("max_samples", _budget(max_samples)))
+    elif ("k_free", None) in items or ("k_unknown", None) in items:
+        items.append(("max_samples", None))  # keeping 'all' of a class leaves no budget to share
     items += typed(
         window__n_past=n_past,
         window__n_future=n_future,
