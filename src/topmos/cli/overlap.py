@@ -176,8 +176,6 @@ def preprocess_cmd(
         items.append(("k_unknown", _ratio(k_unknown, "--k-unknown")))
     if max_samples is not None:
         items.append(("max_samples", _budget(max_samples)))
-    elif ("k_free", None) in items or ("k_unknown", None) in items:
-        items.append(("max_samples", None))  # keeping 'all' of a class leaves no budget to share
     items += typed(
         window__n_past=n_past,
         window__n_future=n_future,

@@ -6,7 +6,7 @@ only choose the keyframes that get one (see :mod:`topmos.data.overlap`).
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
 from pydantic import Field, model_validator
 
@@ -30,28 +30,33 @@ class PreprocessConfig(Windowed):
     # per-keyframe budget of stored samples (None: no budget). It is shared 1 : k_free :
     # k_unknown (10 : 5 : 1 free : unknown : occupied with the paper's caps): at most
     # B = floor(max_samples / (1 + k_free + k_unknown)) occupied samples, then the caps on what
-    # is kept; each class a seeded uniform subset (docs/overlap.md, "The sample budget")
+    # is kept; each class a seeded uniform subset (docs/overlap.md, "The sample budget"). With
+    # k_free or k_unknown None (keep all) there is no budget: max_samples is dropped
     max_samples: int | None = Field(None, ge=1)
 
+    @model_validator(mode="before")
+    @classmethod
+    def _no_budget_without_caps(cls, data: Any) -> Any:
+        # keeping all of a class ('all', None) leaves no ratio to share a budget in: no budget
+        if isinstance(data, dict) and (
+            ("k_free" in data and data["k_free"] is None)
+            or ("k_unknown" in data and data["k_unknown"] is None)
+        ):
+            data = {k: v for k, v in data.items() if k != "max_samples"}
+        return data
+
     @model_validator(mode="after")
-    def _budget_needs_caps(self) -> PreprocessConfig:
-        if self.max_samples is None:
-            return self
-        if self.k_free is None or self.k_unknown is None:
-            raise ValueError(
-                "max_samples (a per-keyframe sample budget) needs k_free and k_unknown "
-                "(the budget is shared in their ratios); set both or max_samples: null"
-            )
-        if self.max_samples < 1 + self.k_free + self.k_unknown:
-            raise ValueError(
-                f"max_samples {self.max_samples} < 1 + k_free + k_unknown "
-                f"({1 + self.k_free + self.k_unknown:g}): the budget holds no occupied sample"
-            )
+    def _budget_holds_an_occupied_sample(self) -> PreprocessConfig:
+        if self.max_samples is not None and self.k_free is not None and self.k_unknown is not None:
+            if self.max_samples < 1 + self.k_free + self.k_unknown:
+                raise ValueError(
+                    f"max_samples {self.max_samples} < 1 + k_free + k_unknown "
+                    f"({1 + self.k_free + self.k_unknown:g}): the budget holds no occupied sample"
+                )
         return self
 
     def occupied_budget(self) -> int | None:
         """B: the most occupied samples an entry keeps (None: all)."""
-        if self.max_samples is None:
+        if self.max_samples is None or self.k_free is None or self.k_unknown is None:
             return None
-        assert self.k_free is not None and self.k_unknown is not None
         return int(self.max_samples // (1.0 + self.k_free + self.k_unknown))

@@ -35,8 +35,9 @@ def test_budget_rule_by_hand():
     assert budget_counts((20, 30, 7), cfg) == (20, 30, 7)  # everything kept
     assert budget_counts((20, 0, 7), cfg) == (0, 0, 0)  # no occupied: nothing (paper's rule)
     assert PreprocessConfig(max_samples=1000, k_free=3, k_unknown=0.5).occupied_budget() == 222
-    with pytest.raises(ValidationError, match="needs k_free and k_unknown"):
-        PreprocessConfig(max_samples=1000, k_free=None)
+    # keeping all free or unknown samples leaves no ratio to share a budget in: none
+    assert PreprocessConfig(max_samples=1000, k_free=None).max_samples is None
+    assert PreprocessConfig(max_samples=1000, k_unknown=None).occupied_budget() is None
     with pytest.raises(ValidationError, match="holds no occupied sample"):
         PreprocessConfig(max_samples=15)
 

@@ -47,7 +47,7 @@ def compute_entry(
     (label, beam_index, slot, distance). stats: class counts before / after capping and sizes.
     """
     cur = sample.current.points
-    if config.max_samples is not None:
+    if config.occupied_budget() is not None:
         return _budgeted_entry(sample, beam_divergence, config)
     parts = []
     for slot, adj in enumerate(sample.adjacent):

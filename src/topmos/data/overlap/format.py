@@ -72,6 +72,8 @@ def entry_settings(config: PreprocessConfig, beam_divergence: float) -> dict[str
     d = config.model_dump(mode="json", exclude={"window"})
     window = config.window.for_targets().model_dump(mode="json")
     d.update({k: v for k, v in window.items() if k not in ("n_input", "full_window")})
+    if config.occupied_budget() is None:
+        d["max_samples"] = None  # no budget (none given, or a class kept whole)
     for name, before in LATER_KEYED.items():
         if name in d and d[name] == before:
             del d[name]
