@@ -62,11 +62,12 @@ def _scene(seed: int, shift):
     return cur, adj
 
 
-def _reference_selection(cur, adj, theta, caps_k, salt):
+def _reference_selection(cur, adj, theta, caps_k, salt, normal="unit"):
     """Every sample by temporal_overlap, its priority, then the k lowest of each class."""
     rows = []
     for slot, (pts, origin) in enumerate(adj):
-        s = temporal_overlap(cur, pts, origin, theta)  # sorted by (beam, adjacent, distance)
+        # sorted by (beam, adjacent, distance)
+        s = temporal_overlap(cur, pts, origin, theta, normal=normal)
         pair = s.beam_index.astype(np.int64) * len(pts) + s.adjacent_index
         start = np.r_[0, np.flatnonzero(np.diff(pair)) + 1]
         rank = np.arange(len(pair)) - np.repeat(start, np.diff(np.r_[start, len(pair)]))
@@ -87,14 +88,16 @@ def _reference_selection(cur, adj, theta, caps_k, salt):
     return out
 
 
-@pytest.mark.parametrize("static", [False, True])
-def test_selected_overlap_equals_selecting_after_the_full_computation(static):
+@pytest.mark.parametrize(
+    "static, normal", [(False, "unit"), (True, "unit"), (False, "unnormalised")]
+)
+def test_selected_overlap_equals_selecting_after_the_full_computation(static, normal):
     shift = [(1e-4, 0, 0), (0, 2e-4, 0)] if static else [(-1.2, 0.1, 0.0), (1.1, -0.2, 0.02)]
     cur, adj = _scene(5, shift)
     theta, salt = 0.01, keyframe_salt(0, "seq", 7)
     caps = (100, 20, 40) if static else (300, 40, 90)
-    got = selected_overlap(cur, adj, theta, caps, salt, chunk_size=5000)
-    ref = _reference_selection(cur, adj, theta, caps, salt)
+    got = selected_overlap(cur, adj, theta, caps, salt, chunk_size=5000, normal=normal)
+    ref = _reference_selection(cur, adj, theta, caps, salt, normal)
     for cls in (FREE, OCCUPIED, UNKNOWN):
         n, prio, beam, sl, dist, conf = ref[cls]
         assert got.seen[cls] == n
