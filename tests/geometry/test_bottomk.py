@@ -73,7 +73,6 @@ def _reference_selection(cur, adj, theta, caps_k, salt, normal="unit"):
         rank = np.arange(len(pair)) - np.repeat(start, np.diff(np.r_[start, len(pair)]))
         prio = priorities(salt, slot, s.beam_index, s.adjacent_index, rank)
         rows.append((np.full(len(s), slot), s, prio))
-    slot = np.concatenate([r[0] for r in rows])
     out = {}
     for cls in (FREE, OCCUPIED, UNKNOWN):
         parts = [(r[0], r[1].select(r[1].label == cls), r[2][r[1].label == cls]) for r in rows]
@@ -84,7 +83,6 @@ def _reference_selection(cur, adj, theta, caps_k, salt, normal="unit"):
         conf = np.concatenate([p[1].confidence for p in parts])
         take = np.argsort(prio, kind="stable")[: caps_k[cls]]
         out[cls] = (len(prio), prio[take], beam[take], sl[take], dist[take], conf[take])
-    del slot
     return out
 
 
