@@ -195,7 +195,10 @@ def show_overlap(
         f"{k} <= {v:g} x occupied" for k, v in (("free", config.k_free), ("unknown", config.k_unknown))
         if v is not None
     )  # fmt: skip
-    what += f"\nsamples as stored, after capping ({capped or 'no cap'}); drawn stratified by class"
+    budget = config.occupied_budget()
+    if budget is not None:
+        capped = f"budget {config.max_samples:,}, occupied <= {budget:,}, " + capped
+    what += f"\nsamples as stored: {capped or 'no cap'}\ndrawn: a sample stratified by class"
     pos = entry.positions(sample.current.points)[keep]
     path, drawn = plot_overlap_bev(
         sample.current.points, pos, entry.label[keep], out, origins, extent, title=what

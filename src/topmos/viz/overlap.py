@@ -94,7 +94,7 @@ def plot_overlap_bev(
     )
     # draw free first, then unknown, then occupied on top (the rare class must stay visible)
     grow = float(np.clip(np.sqrt(100_000 / max(len(label), 1)), 1.0, 6.0))  # few samples: bigger
-    for k, size in ((0, 0.4), (2, 0.8), (1, 1.5)):
+    for order, (k, size) in enumerate(((0, 0.4), (2, 0.8), (1, 1.5))):
         size *= grow
         m = label == k
         if m.any():
@@ -104,7 +104,7 @@ def plot_overlap_bev(
                 s=size,
                 c=[LABEL_COLORS[k]],
                 linewidths=0,
-                zorder=2 + k,
+                zorder=2 + order,  # occupied on top
             )
     ax.plot([0], [0], marker="^", c="k", ms=8, zorder=10)
     if origins is not None and len(origins):
