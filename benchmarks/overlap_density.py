@@ -1,7 +1,7 @@
 """TOP pre-processing of a dataset's keyframes at full resolution, ONE core: time, size, shares.
 
     python benchmarks/overlap_density.py DATA [--kind custom] [--stride 5] [--keyframes 30,31,32]
-        [--theta 0.002] [--max-samples 800000|none] [--shares]
+        [--theta 0.002] [--max-samples 800000|none] [--shares] [--profile]
 
 For each keyframe: the 4D sample (6 past + 6 future adjacent scans, the paper profile's crop and
 ego box, ``--stride`` scans apart), then the cache entry as ``topmos preprocess`` computes and
@@ -9,7 +9,8 @@ encodes it, with its wall, user and system seconds, peak RSS, entry bytes and th
 before / after capping. ``--shares`` also computes every sample of the first keyframe
 (``temporal_overlap`` per adjacent scan, nothing capped) and prints the share of current rays
 with at least one sample (of any class, of each class), the class shares and samples per ray:
-what the pretext sees of a dataset. One JSON line per keyframe (and one for the shares).
+what the pretext sees of a dataset. One JSON line per keyframe (and one for the shares);
+``--profile`` prints where the first keyframe's time went (cProfile, by own time).
 """
 
 from __future__ import annotations
@@ -20,7 +21,9 @@ for _var in ("OMP_NUM_THREADS", "OPENBLAS_NUM_THREADS", "MKL_NUM_THREADS", "NUMB
     os.environ[_var] = "1"
 
 import argparse  # noqa: E402
+import cProfile  # noqa: E402
 import json  # noqa: E402
+import pstats  # noqa: E402
 import resource  # noqa: E402
 import time  # noqa: E402
 
@@ -65,6 +68,7 @@ def main() -> None:
     ap.add_argument("--theta", type=float, default=None, help="rad (default: the sequence's)")
     ap.add_argument("--max-samples", default=None, help="budget (default: the paper profile's)")
     ap.add_argument("--shares", action="store_true", help="also the shares of the first keyframe")
+    ap.add_argument("--profile", action="store_true", help="cProfile the first keyframe's entry")
     args = ap.parse_args()
 
     seq = open_dataset(args.data, kind=args.kind).sequences()[0]
@@ -82,14 +86,20 @@ def main() -> None:
     theta = args.theta or float(seq.beam_divergence)
     for k in keys:
         sample = builder[k]
+        prof = cProfile.Profile() if args.profile and k == keys[0] else None
         r0, t0 = resource.getrusage(resource.RUSAGE_SELF), time.perf_counter()
+        if prof is not None:
+            prof.enable()
         arrays, stats = compute_entry(sample, theta, cfg)
+        if prof is not None:
+            prof.disable()
+            pstats.Stats(prof).sort_stats("tottime").print_stats(8)
         data = encode_entry({"stats": stats}, arrays)
         r1 = resource.getrusage(resource.RUSAGE_SELF)
         row = {
             "keyframe": k,
             "theta": theta,
-            "max_samples": cfg.max_samples,
+            "max_samples": getattr(cfg, "max_samples", None),  # (none before the budget)
             "n_current": stats["n_current"],
             "wall_s": round(time.perf_counter() - t0, 2),
             "user_s": round(r1.ru_utime - r0.ru_utime, 2),
