@@ -83,5 +83,8 @@ def test_budget_is_in_the_key_and_caches_without_it_keep_theirs(tmp_path):
     preprocess([seq], tmp_path, cfg, progress=False)
     entry = OverlapCache(tmp_path).load(seq.name, 1)
     assert len(entry) <= 400 and OverlapCache(tmp_path).config.max_samples == 400
+    assert OverlapCache(tmp_path).verify() == []
+    rerun = preprocess([seq], tmp_path, cfg, progress=False)
+    assert rerun.computed == 0 and rerun.skipped == rerun.keyframes == 2  # a rerun reuses them
     with pytest.raises(CacheError, match="max_samples"):
         preprocess([seq], tmp_path, cfg.model_copy(update={"max_samples": 800}), progress=False)
