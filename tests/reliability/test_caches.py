@@ -80,6 +80,7 @@ def test_changed_poses_recompute_exactly_the_affected_entries(tiny, tmp_path):
     _move_scan(root, 2, dx=-0.25)  # keyframes 2..4
     args = ["preprocess", str(root), "--out", str(cache), "--n-past", "2", "--n-future", "2"]
     args += ["--n-input", "2", "--crop", "-25,25,-25,25,-4.5,4.5", "--quiet", "--split", "train"]
+    args += ["--max-samples", "none"]  # the cache above was built without a budget
     r = runner.invoke(app, args)
     assert r.exit_code == 0, r.output
     assert (
