@@ -39,6 +39,7 @@ def test_messages_stay_one_line_on_a_narrow_terminal(tmp_path):
     assert len(ok) == 1 and ok[0].endswith(f"checked against {data}"), r.output
     # the status line of a run (what a test of before grepped, split by rich at 40 columns)
     args = ["preprocess", str(data), "--out", str(cache), "--n-past", "1", "--n-future", "1"]
+    args += ["--max-samples", "none"]  # as the cache above, built without a budget
     r = runner.invoke(app, [*args, "--n-input", "1", "--crop", "none", "--quiet"], env=narrow)
     assert r.exit_code == 0, r.output
     assert r.output.splitlines()[0].startswith("shard 0/1: 4 keyframes: 0 computed (0 because")
