@@ -62,3 +62,21 @@ def test_describe_names_what_the_window_applies():
     )
     assert "no crop" in SampleWindow(crop=None).describe()
     assert SampleWindow(ego_box="auto").describe().endswith("the dataset's ego box")
+
+
+def test_too_few_scans_says_how_many_it_has_and_needs():
+    """The paper's 2 Hz window (stride 5, 6 input, 6 past, 6 future scans) needs 30 scans before
+    and after a keyframe: 61 in all. 60 scans give none, and the message says both numbers."""
+    w = SampleWindow(stride=5)
+    assert w.scans_needed == 61
+    assert w.keyframes(61) == [30] and w.keyframes(60) == []
+    assert w.too_few_scans({"drive": 61}) is None
+    msg = w.too_few_scans({"drive": 60})
+    assert (
+        "sequence drive has 60 scans, one window needs 61 (30 before the keyframe, 30 after" in msg
+    )
+    many = w.too_few_scans({"a": 12, "b": 40})
+    assert "the longest of 2 sequences (b) has 40 scans, one window needs 61" in many
+    # the inputs reaching further than the past targets set the scans before
+    assert SampleWindow(n_input=10, n_past=2, n_future=1, stride=2).scans_needed == 9 * 2 + 2 + 1
+    assert SampleWindow(full_window=False).scans_needed == 1

@@ -4,7 +4,13 @@ import numpy as np
 import pytest
 
 from topmos.data.readers import DatasetError
-from topmos.data.readers.custom import CustomDataset, read_pcd, read_ply, read_points
+from topmos.data.readers.custom import (
+    CustomDataset,
+    bin_layout,
+    read_pcd,
+    read_ply,
+    read_points,
+)
 from topmos.data.registry import open_dataset
 
 RNG = np.random.default_rng(0)
@@ -66,6 +72,7 @@ def test_ply_ascii_and_binary(tmp_path, binary):
 def test_bin_and_npy(tmp_path):
     np.column_stack([PTS, INT]).astype("<f4").tofile(tmp_path / "a.bin")
     np.save(tmp_path / "b.npy", PTS)
+    # 50 points of 16 bytes = 800 bytes = 40 points of 20: KITTI's, as no ring column is there
     pts, inten = read_points(tmp_path / "a.bin")
     assert np.array_equal(pts, PTS) and np.array_equal(inten, INT)
     pts, inten = read_points(tmp_path / "b.npy")
@@ -150,3 +157,69 @@ def test_camera_frame_poses_are_warned_about(tmp_path):
     with warnings.catch_warnings():
         warnings.simplefilter("error")
         open_dataset(d).sequences()
+
+
+def _bin(path, n, cols):
+    """n points of ``cols`` float32 (x, y, z, intensity, ring...) written as ``path``."""
+    table = np.column_stack([PTS[:n], INT[:n]] + [np.full(n, 7.0)] * (cols - 4))
+    table.astype("<f4").tofile(path)
+    return table.astype(np.float32)
+
+
+def test_bin_layout_from_sizes_names_and_option(tmp_path):
+    """Sizes that fit one layout decide it; 16 and 20 bytes both dividing every size is an error
+    naming the options; a .pcd.bin name is nuScenes' 5 floats; the option is taken as given."""
+    k = tmp_path / "k"
+    k.mkdir()
+    ref = [_bin(k / f"{i}.bin", n, 4) for i, n in enumerate((46, 50))]  # 736 bytes: 16 only
+    assert bin_layout(sorted(k.glob("*.bin"))) == "kitti"
+    (k / "poses.txt").write_text(_poses(2))
+    seq = CustomDataset(k).sequence("k")
+    assert seq.point_layout == "kitti"
+    # 50 points (800 bytes) alone fit both; the folder's other file decides it
+    assert np.array_equal(seq.load(1).points, ref[1][:, :3])
+    nu = tmp_path / "n"
+    nu.mkdir()
+    ref = _bin(nu / "0.bin", 49, 5)  # 980 bytes: 20 only
+    assert bin_layout([nu / "0.bin"]) == "nuscenes"
+    pts, inten = read_points(nu / "0.bin")
+    assert np.array_equal(pts, ref[:, :3]) and np.array_equal(inten, ref[:, 3])
+    _bin(nu / "1.pcd.bin", 48, 5)  # 960 bytes fits both; the name decides
+    assert bin_layout([nu / "1.pcd.bin"]) == "nuscenes"
+    # sizes that fit both (40 points of 16 bytes = 32 of 20): KITTI's 4 floats, unless the
+    # fifth values are ring numbers, as in a nuScenes sweep under a plain .bin name
+    both = tmp_path / "both"
+    both.mkdir()
+    for i in range(3):
+        _bin(both / f"{i}.bin", 40, 4)
+    (both / "poses.txt").write_text(_poses(3))
+    assert CustomDataset(both).sequence("both").point_layout == "kitti"
+    rings = tmp_path / "rings"
+    rings.mkdir()
+    for i in range(3):
+        _bin(rings / f"{i}.bin", 48, 5)  # 960 bytes: 60 points of 16, 48 of 20
+    (rings / "poses.txt").write_text(_poses(3))
+    with pytest.raises(DatasetError, match=r"rings: all 3 \.bin scans: .*fifth value is a ring"):
+        CustomDataset(rings)
+    assert CustomDataset(rings, point_layout="kitti").sequence("rings").point_layout == "kitti"
+    seq = CustomDataset(rings, point_layout="nuscenes").sequence("rings")
+    assert np.array_equal(seq.load(0).points, PTS[:48])
+    with pytest.raises(DatasetError, match="point_layout 'xyz'"):
+        CustomDataset(both, point_layout="xyz")
+    (tmp_path / "odd.bin").write_bytes(b"\0" * 1004)  # neither 16 nor 20 divides it
+    with pytest.raises(DatasetError, match=r"odd\.bin: file size 1004 bytes fits no point layout"):
+        read_points(tmp_path / "odd.bin")
+    # a layout that contradicts the size: the error names the file and the layouts
+    with pytest.raises(DatasetError, match=r"0\.bin: .*not a multiple of 20"):
+        read_points(k / "0.bin", "nuscenes")
+
+
+def test_binary_pcd_zero_padding_is_read_other_trailing_bytes_refused(tmp_path):
+    _pcd(tmp_path / "a.pcd", True, extra_field=False)
+    raw = (tmp_path / "a.pcd").read_bytes()
+    (tmp_path / "pad.pcd").write_bytes(raw + b"\0" * 3906)  # as the real KITTI raw PCDs
+    pts, inten = read_pcd(tmp_path / "pad.pcd")
+    assert np.array_equal(pts, PTS) and np.array_equal(inten, INT)
+    (tmp_path / "junk.pcd").write_bytes(raw + b"\0" * 8 + b"\1" * 8)
+    with pytest.raises(DatasetError, match=r"junk\.pcd: .*16 bytes after .*not zero padding"):
+        read_pcd(tmp_path / "junk.pcd")

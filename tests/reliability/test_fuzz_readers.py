@@ -157,10 +157,12 @@ def check_scan(points: np.ndarray, intensity: np.ndarray) -> None:
 
 
 def reference_bin(data: bytes) -> np.ndarray | None:
-    """An independent decoding of a KITTI .bin: float32 rows of 4, finite xyz rows kept."""
-    if len(data) % 16:
+    """An independent decoding of a .bin: float32 rows of 4 (KITTI) when 16 bytes divide the
+    size, else rows of 5 (nuScenes) when 20 do; finite xyz rows kept."""
+    cols = 4 if len(data) % 16 == 0 else 5 if len(data) % 20 == 0 else 0
+    if not cols:
         return None
-    cloud = np.frombuffer(data, "<f4").reshape(-1, 4)
+    cloud = np.frombuffer(data, "<f4").reshape(-1, cols)
     return cloud[np.isfinite(cloud[:, :3]).all(axis=1)]
 
 

@@ -58,6 +58,12 @@ def poses(
     ground_truth: Path | None = typer.Option(
         None, "--ground-truth", help="poses file to score the estimate against (one folder)"
     ),
+    point_layout: str = typer.Option(
+        "auto",
+        "--point-layout",
+        help=".bin scans: kitti (4 float32), nuscenes (5 float32) or auto (.pcd.bin names, "
+        "else the file sizes)",
+    ),
 ) -> None:
     """LiDAR odometry (KISS-ICP) for a folder of scans: writes FOLDER/poses.txt.
 
@@ -89,7 +95,13 @@ def poses(
     # a missing extra: one line through the commands' error boundary (topmos.cli.app)
     out_console = console()
     res = estimate_scan_poses(
-        scans_dir, settings, out=out, force=force, ground_truth=ground_truth, console=out_console
+        scans_dir,
+        settings,
+        out=out,
+        force=force,
+        ground_truth=ground_truth,
+        console=out_console,
+        point_layout=point_layout,
     )
     for line in odometry_lines(res):
         out_console.print(line)

@@ -138,6 +138,33 @@ class SampleWindow(Config):
         ahead = self.n_future * self.stride
         return list(range(back, n_scans - ahead))
 
+    @property
+    def scans_needed(self) -> int:
+        """Scans a sequence needs for one keyframe: with ``full_window`` the keyframe, the scans
+        before it (inputs or past targets, whichever reach further) and the future targets."""
+        if not self.full_window:
+            return 1
+        return (max(self.n_input - 1, self.n_past) + self.n_future) * self.stride + 1
+
+    def too_few_scans(self, lengths: dict[str, int]) -> str | None:
+        """None when a sequence of ``lengths`` ({name: scans}) has a keyframe; else one line
+        saying how many scans the longest has and how many one window needs."""
+        if any(self.keyframes(n) for n in lengths.values()):
+            return None
+        name, n = max(lengths.items(), key=lambda kv: kv[1], default=("none", 0))
+        back = max(self.n_input - 1, self.n_past) * self.stride
+        where = (
+            f"sequence {name} has {n} scans"
+            if len(lengths) == 1
+            else (f"the longest of {len(lengths)} sequences ({name}) has {n} scans")
+        )
+        return (
+            f"no keyframes: {where}, one window needs {self.scans_needed} ({back} before the "
+            f"keyframe, {self.n_future * self.stride} after: {self.n_input} input, "
+            f"{self.n_past} past, {self.n_future} future scans at stride {self.stride}); use a "
+            "shorter window (n_past, n_future, n_input, stride) or more scans"
+        )
+
     def describe(self) -> str:
         """One line of what this window applies to a scan (printed by ``predict``, which takes
         the checkpoint's window rather than options of its own)."""

@@ -33,7 +33,7 @@ from scipy.spatial import cKDTree
 
 from topmos.config import Config
 from topmos.data.readers import DatasetError
-from topmos.data.readers.custom import SCAN_SUFFIXES, read_points, scan_files
+from topmos.data.readers.custom import SCAN_SUFFIXES, bin_layout, read_points, scan_files
 from topmos.data.sensors import SensorConfig, get_sensor
 from topmos.data.writers.custom import write_poses_file
 from topmos.extras import require
@@ -120,8 +120,8 @@ def _kiss(settings: OdometrySettings) -> Any:
     return KissICP(cfg)
 
 
-def _load(path: Path) -> np.ndarray:
-    pts, _ = read_points(path)
+def _load(path: Path, layout: str | None = None) -> np.ndarray:
+    pts, _ = read_points(path, layout)
     return pts.astype(np.float64)
 
 
@@ -132,11 +132,14 @@ def estimate_poses(
     scan_period: float = 0.1,
     progress: Callable[[int], None] | None = None,
     where: str | Path = "",
+    point_layout: str = "auto",
 ) -> OdometryResult:
     """KISS-ICP poses of the scan ``files`` in the given order (see module doc).
 
     times: (S,) seconds (for the speed check); default ``scan_period`` apart.
     progress: called with the number of scans registered after each scan.
+    point_layout: of ``.bin`` scans, one for all ``files``
+    (:func:`topmos.data.readers.custom.bin_layout`).
     """
     where = Path(where) if where else (Path(files[0]).parent if files else Path("."))
     require("kiss_icp", "odometry", "LiDAR odometry (KISS-ICP)")
@@ -145,6 +148,7 @@ def estimate_poses(
             f"{where}: odometry needs at least {MIN_SCANS} scans in scan order, found "
             f"{len(files)} ({', '.join(SCAN_SUFFIXES)})"
         )
+    layout = bin_layout(files, point_layout, where)
     s = (settings or OdometrySettings()).model_copy()
     t = np.arange(len(files)) * float(scan_period) if times is None else np.asarray(times, float)
     if len(t) != len(files):
@@ -152,7 +156,7 @@ def estimate_poses(
     cache: dict[int, np.ndarray] = {}
     if s.max_range is None:
         for i in range(min(_DETECT_SCANS, len(files))):
-            cache[i] = _load(files[i])
+            cache[i] = _load(files[i], layout)
         s.max_range = detect_max_range(list(cache.values()))
     if s.voxel_size is None:
         s.voxel_size = s.max_range / 100.0
@@ -164,7 +168,7 @@ def estimate_poses(
     prev_tree: cKDTree | None = None
     t0 = time.perf_counter()
     for i, path in enumerate(files):
-        pts = cache.pop(i) if i in cache else _load(path)
+        pts = cache.pop(i) if i in cache else _load(path, layout)
         r = np.linalg.norm(pts, axis=1)
         pts = pts[(r >= s.min_range) & (r <= s.max_range)]
         if s.drop_ground:
@@ -226,15 +230,18 @@ def estimate_folder_poses(
     settings: OdometrySettings | None = None,
     scan_period: float = 0.1,
     progress: Callable[[int], None] | None = None,
+    point_layout: str = "auto",
 ) -> OdometryResult:
     """KISS-ICP poses of the scans of one folder (natural file-name order; ``times.txt`` used
-    for the speed check when present)."""
+    for the speed check when present; ``point_layout`` of ``.bin`` scans as the reader's)."""
     folder = Path(folder)
     if not folder.is_dir():
         raise OdometryError(f"{folder}: no such folder")
     files = scan_files(folder)
     times = _folder_times(folder, len(files), scan_period) if len(files) >= MIN_SCANS else None
-    return estimate_poses(files, settings, times, scan_period, progress, where=folder)
+    return estimate_poses(
+        files, settings, times, scan_period, progress, where=folder, point_layout=point_layout
+    )
 
 
 def write_folder_poses(result: OdometryResult, path: Path | str | None = None) -> Path:

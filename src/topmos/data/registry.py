@@ -76,7 +76,7 @@ def open_dataset(path: Path | str, kind: str | None = None, **options: Any) -> D
 
     options go to the reader: kitti ``splits``, ``beam_divergence``; nuscenes ``version``,
     ``label_cache``, ``beam_divergence``, ``verbose``; custom ``poses``, ``beam_divergence``,
-    ``scan_period``. Raises :class:`~topmos.data.readers.DatasetError` naming the folder.
+    ``scan_period``, ``ego_box``, ``point_layout``. Raises :class:`~topmos.data.readers.DatasetError` naming the folder.
     """
     root = Path(path)
     if kind is None:

@@ -371,7 +371,13 @@ def predict_folder(
         console.print(f"the checkpoint's window: {model.config.data.window.describe()}")
     estimated = None
     if estimate_poses:
-        estimated = estimate_missing_poses(scans_dir, odometry, progress=progress, console=console)
+        estimated = estimate_missing_poses(
+            scans_dir,
+            odometry,
+            progress=progress,
+            console=console,
+            point_layout=str((options or {}).get("point_layout", "auto")),
+        )
     dataset = open_dataset(scans_dir, kind=kind, **options)
     sequences = dataset.sequences(None)
     out_folder = "semseg" if model.task == "semseg" else "predictions"

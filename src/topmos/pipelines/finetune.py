@@ -51,6 +51,9 @@ def fewshot_sequences(
         val_named = [s.name for s in val_seqs]
         by_name.update({s.name: s for s in val_seqs})
     window = config.data.window.for_inputs()
+    short = window.too_few_scans({s.name: len(s) for s in train_seqs})
+    if short is not None:
+        raise DatasetError(f"{data_path}: {short}")
     split = select_fewshot(
         [s.name for s in train_seqs],
         fs.fraction,

@@ -79,12 +79,16 @@ def _estimate(
     out: Path | None,
     progress: ProgressArg,
     console: Any,
+    point_layout: str = "auto",
 ) -> PosesResult:
     result = PosesResult()
     for folder in folders:
         with Progress(f"KISS-ICP {folder.name}", len(scan_files(folder)), progress, console) as bar:
             res = estimate_folder_poses(
-                folder, settings, progress=lambda k, bar=bar: bar.update(completed=k)
+                folder,
+                settings,
+                progress=lambda k, bar=bar: bar.update(completed=k),
+                point_layout=point_layout,
             )
         result.results.append(res)
         result.paths.append(write_folder_poses(res, out))
@@ -99,12 +103,14 @@ def estimate_scan_poses(
     ground_truth: Path | str | None = None,
     progress: ProgressArg = True,
     console: Any = None,
+    point_layout: str = "auto",
 ) -> PosesResult:
     """KISS-ICP poses of every scan folder under ``scans_dir`` (see the module docstring).
 
     out: the poses file to write (one folder only; default ``<folder>/poses.txt``). force:
     overwrite existing poses files (else FileExistsError before anything is computed).
     ground_truth: a poses file to score the estimate against (one folder only).
+    point_layout: of ``.bin`` scans (the custom reader's option of that name).
     """
     root = Path(scans_dir)
     folders = find_scan_folders(root)
@@ -120,7 +126,9 @@ def estimate_scan_poses(
     existing = [p for p in target if p.exists()]
     if existing and not force:
         raise FileExistsError(f"{existing[0]} exists; pass --force to overwrite it")
-    result = _estimate(folders, settings, Path(out) if out else None, progress, console)
+    result = _estimate(
+        folders, settings, Path(out) if out else None, progress, console, point_layout
+    )
     if ground_truth is not None:
         result.score = score_trajectory(ground_truth, result.results[0].poses)
     return result
@@ -131,8 +139,9 @@ def estimate_missing_poses(
     settings: OdometrySettings | None = None,
     progress: ProgressArg = True,
     console: Any = None,
+    point_layout: str = "auto",
 ) -> PosesResult:
     """KISS-ICP poses for every scan folder under ``scans_dir`` without a ``poses.txt`` (none
     estimated when every folder has one)."""
     folders = [f for f in find_scan_folders(Path(scans_dir)) if not (f / "poses.txt").is_file()]
-    return _estimate(folders, settings, None, progress, console)
+    return _estimate(folders, settings, None, progress, console, point_layout)

@@ -4,6 +4,7 @@ picture of one keyframe's overlap samples (``topmos show-overlap``)."""
 from __future__ import annotations
 
 import json
+import warnings
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -89,6 +90,19 @@ def run_preprocess(
     if shard >= num_shards:
         raise ConfigError(f"shard {shard} must be < num_shards {num_shards}")
     sequences = data.sequences()
+    lengths = {s.name: len(s) for s in sequences}
+    short = config.window.too_few_scans(lengths)
+    if short is not None:  # else the run would write an empty cache and say nothing
+        raise DatasetError(f"{data.path}: {short}")
+    skipped = [n for n, k in lengths.items() if not config.window.keyframes(k)]
+    if skipped:
+        warnings.warn(
+            f"{data.path}: {len(skipped)} of {len(lengths)} sequences have no keyframe (fewer "
+            f"than the {config.window.scans_needed} scans one window needs): "
+            + ", ".join(f"{n} ({lengths[n]} scans)" for n in skipped[:5])
+            + (" ..." if len(skipped) > 5 else ""),
+            stacklevel=2,
+        )
     report = preprocess(
         sequences,
         out,

@@ -81,10 +81,13 @@ class PretrainDataset(KeyframeSamples, Dataset):
             keyframes = self._default_keyframes()
         if not keyframes:
             w = data.window
+            short = w.too_few_scans({s.name: len(s) for s in sequences})
             raise DatasetError(
-                "no training keyframes: the sequences are shorter than the input + adjacent "
-                f"window ({w.n_input} input, {w.n_past} past, {w.n_future} future scans, "
-                f"stride {w.stride}) or the cache has no entries for them"
+                f"no training keyframes: {short.removeprefix('no keyframes: ')}"
+                if short is not None
+                else "no training keyframes: the overlap cache has no entries for the "
+                f"sequences' keyframes ({w.n_input} input, {w.n_past} past, {w.n_future} future "
+                f"scans, stride {w.stride})"
             )
         super().__init__(sequences, data.window, keyframes)
 

@@ -1,8 +1,13 @@
 """Custom scan folders (for inference on your own data).
 
-A folder of scans, one file per scan, sorted by file name: ``.bin`` (KITTI float32 x, y, z,
-intensity), ``.pcd`` (ASCII or binary; fields x, y, z and optionally intensity), ``.ply`` (ASCII or
-binary_little_endian; vertex x, y, z and optionally intensity) or ``.npy`` ((N, 3) or (N, 4)).
+A folder of scans, one file per scan, sorted by file name: ``.bin`` (float32 x, y, z, intensity
+and, in nuScenes' layout, ring), ``.pcd`` (ASCII or binary; fields x, y, z and optionally
+intensity), ``.ply`` (ASCII or binary_little_endian; vertex x, y, z and optionally intensity) or
+``.npy`` ((N, 3) or (N, 4)). The ``.bin`` layout (:func:`bin_layout`): the ``point_layout``
+option, else nuScenes' 5 float32 for ``.pcd.bin`` names, else the file sizes decide (16 bytes
+per point: KITTI's 4 float32, 20: nuScenes' 5); sizes that fit both are an error naming the
+options, never a guess. A binary ``.pcd`` may carry zero padding after its payload, as real
+writers leave it (PCL reads ``POINTS`` points and ignores the rest).
 The root is either such a folder (one sequence) or a folder of such folders (one sequence each).
 
 Poses (sensor -> world, KITTI style: 12 numbers = row-major 3x4 per line, one line per scan) come
@@ -183,11 +188,18 @@ def read_pcd(path: Path) -> tuple[np.ndarray, np.ndarray]:
         cols = {name: table[:, k] for k, name in enumerate(dtype.names)}
     elif mode == "binary":
         need, have = n * dtype.itemsize, len(raw) - pos
-        if have != need:
-            what = "truncated" if have < need else "longer than its header says"
+        if have < need:
             raise DatasetError(
-                f"{path}: binary PCD {what}: {have} data bytes, POINTS {n} x {dtype.itemsize} "
+                f"{path}: binary PCD truncated: {have} data bytes, POINTS {n} x {dtype.itemsize} "
                 f"bytes = {need}"
+            )
+        # real writers pad the payload (PCL's reader reads POINTS x size bytes and ignores the
+        # rest); zero padding is accepted, other trailing bytes mean the header undercounts
+        if have > need and np.frombuffer(raw, np.uint8, offset=pos + need).any():
+            raise DatasetError(
+                f"{path}: binary PCD longer than its header says and the {have - need} bytes "
+                f"after POINTS {n} x {dtype.itemsize} bytes are not zero padding (wrong POINTS "
+                "or SIZE?)"
             )
         arr = np.frombuffer(raw, dtype=dtype, count=n, offset=pos)
         cols = {name: arr[name].astype(np.float64) for name in dtype.names}
@@ -356,14 +368,117 @@ def read_npy(path: Path) -> tuple[np.ndarray, np.ndarray]:
     return arr[:, :3].astype(np.float32), inten.astype(np.float32)
 
 
-def read_points(path: Path) -> tuple[np.ndarray, np.ndarray]:
-    """Points (N, 3) float32 and intensity (N,) of any supported scan file (finite rows only)."""
+#: float32 values per point of a ``.bin`` scan, by point layout (reader option ``point_layout``)
+BIN_LAYOUTS: dict[str, tuple[str, ...]] = {
+    "kitti": ("x", "y", "z", "intensity"),
+    "nuscenes": ("x", "y", "z", "intensity", "ring"),
+}
+#: the nuScenes sweep name: its layout is nuScenes' whatever the size says
+NUSCENES_BIN_SUFFIX = ".pcd.bin"
+POINT_LAYOUT_CHOICES = ("auto", *BIN_LAYOUTS)
+
+
+def _layout_help() -> str:
+    return ", ".join(
+        f"point_layout={k} ({len(v)} float32: {' '.join(v)})" for k, v in BIN_LAYOUTS.items()
+    )
+
+
+def bin_layout(files: list[Path], layout: str = "auto", where: Path | None = None) -> str | None:
+    """The point layout (a key of :data:`BIN_LAYOUTS`) of the ``.bin`` scans among ``files``
+    (None: none is a ``.bin``), one for the whole folder (one recording, one sensor).
+
+    ``layout`` other than ``auto`` is taken as given. ``auto``: ``.pcd.bin`` names (all of them)
+    are nuScenes sweeps; otherwise the file sizes decide: the layout whose point size (16 or 20
+    bytes) divides every size. Sizes that fit neither are a DatasetError naming the file. Sizes
+    that fit both (all multiples of 80 bytes: one in five single scans, or scans of a fixed point
+    count) are read as ``.bin``'s own format, KITTI's, unless the first file's fifth values, read
+    as 5 floats, are all whole numbers 0..255 (nuScenes' ring column; a KITTI scan's fifth values
+    are its coordinates and reflectances): then the content contradicts the name and it is a
+    DatasetError naming the file and the options, not a guess either way.
+    """
+    bins = [Path(f) for f in files if Path(f).suffix.lower() == ".bin"]
+    if not bins:
+        return None
+    if layout != "auto":
+        if layout not in BIN_LAYOUTS:
+            raise DatasetError(
+                f"{where or bins[0].parent}: point_layout {layout!r}: use one of "
+                f"{', '.join(POINT_LAYOUT_CHOICES)}"
+            )
+        return layout
+    if all(f.name.lower().endswith(NUSCENES_BIN_SUFFIX) for f in bins):
+        return "nuscenes"
+    sizes = {f: f.stat().st_size if f.is_file() else 0 for f in bins}
+    fits = [k for k, v in BIN_LAYOUTS.items() if all(s % (4 * len(v)) == 0 for s in sizes.values())]
+    if len(fits) == 1:
+        return fits[0]
+    if not fits:
+        sizes_of = [4 * len(v) for v in BIN_LAYOUTS.values()]
+        # a file that fits no layout; else each layout is ruled out by a different file
+        odd = next((f for f, n in sizes.items() if all(n % k for k in sizes_of)), bins[0])
+        raise DatasetError(
+            f"{odd}: file size {sizes[odd]} bytes fits no point layout (16 or 20 bytes per "
+            f"point): truncated or not a scan; the layouts are {_layout_help()}"
+        )
+    first = next(f for f in bins if sizes[f] > 0) if any(sizes.values()) else bins[0]
+    if not _looks_like_rings(first):
+        return "kitti"
+    what = f"{first}" if len(bins) == 1 else f"{where or first.parent}: all {len(bins)} .bin scans"
+    raise DatasetError(
+        f"{what}: the size ({sizes[first]} bytes{'' if len(bins) == 1 else ', ...'}) fits "
+        "both point layouts and, read as 5 float32, every point's fifth value is a ring number "
+        f"(as in nuScenes sweeps, usually named .pcd.bin); give the reader option {_layout_help()} "
+        "(--option point_layout=..., topmos poses --point-layout ...)"
+    )
+
+
+def _looks_like_rings(path: Path) -> bool:
+    """Whether every fifth float32 of ``path`` (the fifth value of a 5-float point) is a whole
+    number in 0..255, as nuScenes' ring index (column 5 of its sweeps)."""
+    try:
+        flat = np.fromfile(path, dtype="<f4")
+    except OSError:
+        return False
+    if len(flat) < 5 or len(flat) % 5:
+        return False
+    ring = flat[4::5]
+    return bool(np.all((ring >= 0) & (ring <= 255) & (ring == np.round(ring))))
+
+
+def read_bin(path: Path, layout: str) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) float32 and intensity (N,) of a ``.bin`` of the point ``layout`` (all rows;
+    :func:`read_points` drops the non-finite ones)."""
+    if layout == "kitti":
+        cloud = read_kitti_bin(path)
+        return cloud[:, :3], cloud[:, 3]
+    cols = len(BIN_LAYOUTS[layout])
+    size = path.stat().st_size
+    if size % (4 * cols):
+        raise DatasetError(
+            f"{path}: file size {size} bytes is not a multiple of {4 * cols} ({cols} float32 per "
+            f"point, point_layout={layout}): truncated or another layout ({_layout_help()})"
+        )
+    cloud = np.fromfile(path, dtype="<f4").reshape(-1, cols)
+    return cloud[:, :3], cloud[:, 3]
+
+
+def read_points(path: Path, layout: str | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Points (N, 3) float32 and intensity (N,) of any supported scan file (finite rows only).
+
+    layout: the point layout of a ``.bin`` (:data:`BIN_LAYOUTS`; None: decided from this file's
+    name and size by :func:`bin_layout`, an error when it cannot decide).
+    """
     path = Path(path)
     check_scan_file(path)
     suffix = path.suffix.lower()
     if suffix == ".bin":
-        cloud = read_kitti_bin(path)
-        return cloud[:, :3], cloud[:, 3]
+        pts, inten = read_bin(path, layout or bin_layout([path]) or "kitti")
+        ok = finite_mask(pts, path)
+        if ok is not None:
+            pts, inten = pts[ok], inten[ok]
+        check_not_empty(len(pts), path)
+        return pts, inten
     reader = {".pcd": read_pcd, ".ply": read_ply, ".npy": read_npy}.get(suffix)
     if reader is None:
         raise DatasetError(f"{path}: unsupported scan format (use {', '.join(SCAN_SUFFIXES)})")
@@ -419,6 +534,7 @@ class CustomSequence(Sequence):
         poses_file: Path | None = None,
         beam_divergence: float = 0.003,
         scan_period: float = 0.1,
+        point_layout: str = "auto",
     ):
         self.folder = Path(folder)
         self.name = self.folder.name
@@ -426,6 +542,8 @@ class CustomSequence(Sequence):
         self.files = scan_files(self.folder)
         if not self.files:
             raise DatasetError(f"{self.folder}: no scan files ({', '.join(SCAN_SUFFIXES)})")
+        #: the point layout of the folder's .bin scans (None: it has none)
+        self.point_layout = bin_layout(self.files, point_layout, self.folder)
         odd = _scan_like_folders(self.folder)
         if odd:
             raise DatasetError(
@@ -458,7 +576,7 @@ class CustomSequence(Sequence):
 
     def load(self, index: int) -> Scan:
         path = self.files[index]
-        pts, inten = read_points(path)
+        pts, inten = read_points(path, self.point_layout)
         return Scan(
             points=pts,
             intensity=inten,
@@ -473,7 +591,8 @@ class CustomDataset(Dataset):
     ``beam_divergence`` (rad, default 0.003), ``scan_period`` (s, default 0.1), ``ego_box``
     (the ego-vehicle box in the sensor frame that a window's ``ego_box: auto`` stands for: a
     box ``[[xmin, xmax], [ymin, ymax], [zmin, zmax]]`` or a dataset name of
-    :data:`~topmos.config.window.EGO_BOXES`; default none)."""
+    :data:`~topmos.config.window.EGO_BOXES`; default none), ``point_layout`` (of ``.bin`` scans:
+    ``kitti``, ``nuscenes`` or ``auto``, the default: see :func:`bin_layout`)."""
 
     kind = "custom"
 
@@ -484,8 +603,15 @@ class CustomDataset(Dataset):
         beam_divergence: float = 0.003,
         scan_period: float = 0.1,
         ego_box: Any = None,
+        point_layout: str = "auto",
     ):
         super().__init__(root)
+        if point_layout not in POINT_LAYOUT_CHOICES:
+            raise DatasetError(
+                f"{self.root}: point_layout {point_layout!r}: use one of "
+                f"{', '.join(POINT_LAYOUT_CHOICES)}"
+            )
+        self.point_layout = point_layout
         self.ego_box = _ego_box_option(ego_box, self.root)
         self.folders = find_scan_folders(self.root)
         if not self.folders:
@@ -527,7 +653,11 @@ class CustomDataset(Dataset):
             raise self._unknown_sequence(name)
         folder = self._by_name[name]
         seq = CustomSequence(
-            folder, self._poses_file(folder), self.beam_divergence, self.scan_period
+            folder,
+            self._poses_file(folder),
+            self.beam_divergence,
+            self.scan_period,
+            self.point_layout,
         )
         seq.ego_box = self.ego_box
         return seq
