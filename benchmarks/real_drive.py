@@ -16,6 +16,9 @@ Stages (``--stages``, default all):
   quality (3-class accuracy, IoU of the occupied state) on the held-out keyframes beside the
   trivial predictor of ``benchmarks/pretext_quality.py`` (the class prior) and beside an encoder
   pre-trained the same way on synthetic streets of the ``kitti-small`` sensor only.
+* ``compare``: a real scan (and the labelled SemanticKITTI scan beside the drive) against one
+  scan of the synthetic ``kitti`` and ``kitti-small`` presets: density by range, ground share
+  and roughness, intensity, class shares.
 * ``predict``: ``topmos predict`` on the drive with a model fine-tuned on synthetic KITTI-like
   data (``--checkpoint``, or fine-tuned here: simulated streets, ``cpu-small``), a picture of
   its predictions on one scan (no moving labels exist for these scans: a picture, not a score).
@@ -46,7 +49,7 @@ import numpy as np
 HERE = Path(__file__).resolve().parent
 sys.path.insert(0, str(HERE))
 DEFAULT_SCANS = HERE.parent.parent / "shared" / "realdata" / "kitti-raw-hdl64-pcd"
-STAGES = ("poses", "overlap", "pretrain", "predict")
+STAGES = ("poses", "overlap", "pretrain", "predict", "compare")
 
 
 # -- machine and load ----------------------------------------------------------------------------
@@ -519,6 +522,75 @@ def plot_predictions(scan: Any, pred: np.ndarray, path: Path, k: int) -> None:
     plt.close(fig)
 
 
+# -- real against synthetic ----------------------------------------------------------------------
+def scan_stats(points: np.ndarray, intensity: np.ndarray) -> dict[str, Any]:
+    """Density, ground and intensity figures of one scan (sensor frame)."""
+    from topmos.geometry.ground import fit_ground_plane, ground_mask
+
+    r = np.linalg.norm(points[:, :2], axis=1)
+    g = ground_mask(points)
+    coef = fit_ground_plane(np.asarray(points, np.float64))
+    gp = points[g]
+    # ground roughness: spread of the ground points' heights about the plane (a z = ax + by + c
+    # fit over the ground points within 20 m)
+    near = np.linalg.norm(gp[:, :2], axis=1) < 20.0
+    A = np.column_stack([gp[near, 0], gp[near, 1], np.ones(int(near.sum()))])
+    z = gp[near, 2]
+    resid = z - A @ np.linalg.lstsq(A, z, rcond=None)[0] if len(z) > 3 else np.zeros(1)
+    return {
+        "points": len(points),
+        "share_within_m": {str(d): float(np.mean(r < d)) for d in (10, 20, 40, 70)},
+        "points_per_m2_at_10_20m": float(np.sum((r >= 10) & (r < 20)) / (np.pi * (400 - 100))),
+        "ground_share": float(g.mean()),
+        "ground_plane_found": coef is not None,
+        "ground_height_spread_m": float(np.std(resid)),
+        "intensity": {
+            "min": float(intensity.min()),
+            "median": float(np.median(intensity)),
+            "p95": float(np.percentile(intensity, 95)),
+            "max": float(intensity.max()),
+            "share_zero": float(np.mean(intensity == 0)),
+            "distinct": int(len(np.unique(intensity))),
+        },
+    }
+
+
+def class_shares(semantic: np.ndarray) -> dict[str, float]:
+    from topmos.data.classes import CLASS_NAMES
+
+    u, c = np.unique(np.asarray(semantic), return_counts=True)
+    return {CLASS_NAMES[int(k)]: float(v / c.sum()) for k, v in zip(u, c, strict=True)}
+
+
+def stage_compare(args: argparse.Namespace, out: Path) -> dict[str, Any]:
+    """One real scan of the drive and the real SemanticKITTI scan (its labels) against one scan
+    of the synthetic ``kitti`` (full HDL-64E) and ``kitti-small`` presets."""
+    from topmos.data.readers.custom import read_points
+    from topmos.data.readers.kitti import decode_kitti_labels
+    from topmos.data.simulator.simulate import simulate_sequence
+
+    res: dict[str, Any] = {}
+    files = sorted(args.scans.glob("*.pcd"))
+    pts, inten = read_points(files[len(files) // 2])
+    res["real_drive_scan"] = scan_stats(pts, inten)
+    sk = args.scans.parent / "semantickitti-single" / "sequences" / "00"
+    if sk.is_dir():
+        cloud = np.fromfile(sk / "velodyne" / "000000.bin", "<f4").reshape(-1, 4)
+        sem, _, _ = decode_kitti_labels(np.fromfile(sk / "labels" / "000000.label", "<u4"))
+        res["real_semantickitti_scan"] = {
+            **scan_stats(cloud[:, :3], cloud[:, 3]),
+            "classes": class_shares(sem),
+        }
+    for preset in ("kitti", "kitti-small"):
+        seq = simulate_sequence(preset, 1, seed=0)
+        scan = seq.load(0)
+        res[f"synthetic_{preset}"] = {
+            **scan_stats(scan.points, scan.intensity),
+            "classes": class_shares(scan.semantic),
+        }
+    return res
+
+
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--scans", type=Path, default=DEFAULT_SCANS)
@@ -564,6 +636,7 @@ def main() -> None:
         "overlap": stage_overlap,
         "pretrain": stage_pretrain,
         "predict": stage_predict,
+        "compare": stage_compare,
     }
     for stage in stages:
         t0 = time.perf_counter()

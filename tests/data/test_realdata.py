@@ -172,3 +172,29 @@ def test_real_nuscenes_sweep_reads_as_five_floats(tmp_path: Path) -> None:
         CustomDataset(plain)
     seq = CustomDataset(plain, point_layout="nuscenes").sequence("plain")
     np.testing.assert_array_equal(seq.load(0).points, cloud[:, :3])
+
+
+def test_real_drive_poses_forward_and_reversed_agree(tmp_path: Path) -> None:
+    """KISS-ICP on the first 12 real scans (no ground truth exists): every scan a pose, a city
+    car's speed, and the scans registered in reversed order give the same path within 10 cm and
+    0.5 deg (the whole 80-scan drive: benchmarks/real_drive.py, 8.7 cm over 30 m)."""
+    pytest.importorskip("kiss_icp")
+    from topmos.data.odometry import OdometrySettings, estimate_folder_poses
+
+    files = sorted(realdata(PCD_DIR).glob("*.pcd"))[:12]
+    fwd_dir, rev_dir = tmp_path / "fwd", tmp_path / "rev"
+    fwd_dir.mkdir()
+    rev_dir.mkdir()
+    for j, f in enumerate(files):
+        os.symlink(f, fwd_dir / f"{j:02d}.pcd")
+        os.symlink(f, rev_dir / f"{len(files) - 1 - j:02d}.pcd")
+    P = estimate_folder_poses(fwd_dir, OdometrySettings()).poses
+    R = estimate_folder_poses(rev_dir, OdometrySettings()).poses[::-1]
+    R = np.linalg.inv(R[0]) @ R  # anchored at scan 0 as the forward run
+    assert P.shape == (12, 4, 4) and np.isfinite(P).all()
+    speed = np.linalg.norm(np.diff(P[:, :3, 3], axis=0), axis=1) / 0.1
+    assert 2.0 < speed.min() and speed.max() < 8.0  # m/s: the drive moves at 3-4.7 m/s
+    assert np.ptp(P[:, 2, 3]) < 0.1  # a flat street
+    assert np.linalg.norm(P[:, :3, 3] - R[:, :3, 3], axis=1).max() < 0.1  # measured 5.2 cm
+    cos = (np.trace(np.transpose(P[:, :3, :3], (0, 2, 1)) @ R[:, :3, :3], axis1=1, axis2=2) - 1) / 2
+    assert np.degrees(np.arccos(np.clip(cos, -1, 1))).max() < 0.5
