@@ -451,26 +451,35 @@ def stage_predict(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     from topmos.pipelines.evaluate import predict_folder
 
     ckpt = Path(args.checkpoint) if args.checkpoint else finetuned_checkpoint(args, out)
+    from topmos.data.readers.custom import scan_files
+    from topmos.data.readers.kitti import parse_kitti_poses
+    from topmos.data.writers.custom import write_poses_file
+
+    # the last --predict-scans scans (all by default), with their poses, as a folder of links
+    files = scan_files(args.scans)
+    keep = files[-args.predict_scans :] if args.predict_scans else files
+    scans = out / "predict_scans" / "drive"
+    scans.mkdir(parents=True, exist_ok=True)
+    for f in keep:
+        if not (scans / f.name).exists():
+            (scans / f.name).symlink_to(f.resolve())
+    write_poses_file(scans / "poses.txt", parse_kitti_poses(out / "poses.txt")[-len(keep) :])
     t0 = time.perf_counter()
-    predict_folder(
-        ckpt,
-        args.scans,
-        progress=False,
-        out_dir=out / "predictions",
-        threads=args.threads,
-        poses=str(out / "poses.txt"),
-    )
+    predict_folder(ckpt, scans, progress=False, out_dir=out / "predictions", threads=args.threads)
     sec = time.perf_counter() - t0
-    seq = CustomDataset(args.scans, poses=out / "poses.txt").sequence(args.scans.name)
-    pred_dir = out / "predictions" / args.scans.name / "predictions"
+    seq = CustomDataset(scans).sequence("drive")
+    pred_dir = out / "predictions" / "drive" / "predictions"
     shares = []
     for f in seq.files:
         p = np.load(pred_dir / f"{f.stem}.npy")
         shares.append((np.mean(p == 1), np.mean(p == -1)))
     shares = np.asarray(shares)
-    k = args.picture_scan
+    k = min(args.picture_scan, len(seq) - 1) if args.picture_scan >= 0 else len(seq) - 1
     plot_predictions(
-        seq.load(k), np.load(pred_dir / f"{seq.files[k].stem}.npy"), out / "predictions.png", k
+        seq.load(k),
+        np.load(pred_dir / f"{seq.files[k].stem}.npy"),
+        out / "predictions.png",
+        files.index(keep[k]),
     )
     return {
         "checkpoint": str(ckpt),
@@ -479,7 +488,8 @@ def stage_predict(args: argparse.Namespace, out: Path) -> dict[str, Any]:
         "moving_share_mean": float(shares[:, 0].mean()),
         "moving_share_max": float(shares[:, 0].max()),
         "not_predicted_share_mean": float(shares[:, 1].mean()),
-        "picture_scan": k,
+        "predicted_scans": [files.index(keep[0]), len(files)],
+        "picture_scan": files.index(keep[k]),
     }
 
 
@@ -614,7 +624,8 @@ def main() -> None:
     p.add_argument("--finetune-streets", type=int, default=3)
     p.add_argument("--finetune-scans", type=int, default=60)
     p.add_argument("--finetune-epochs", type=int, default=4)
-    p.add_argument("--picture-scan", type=int, default=60)
+    p.add_argument("--picture-scan", type=int, default=-1, help="of the predicted (-1: last)")
+    p.add_argument("--predict-scans", type=int, default=0, help="predict the last N (0: all)")
     p.add_argument("--residual-every", type=int, default=1, help="scan step of the residuals")
     p.add_argument("--set", action="append", default=[], help="extra pre-training KEY=VALUE")
     args = p.parse_args()
