@@ -602,7 +602,7 @@ def stage_compare(args: argparse.Namespace, out: Path) -> dict[str, Any]:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+    p = argparse.ArgumentParser(description=" ".join(__doc__.split("\n\n")[0].split()))
     p.add_argument("--scans", type=Path, default=DEFAULT_SCANS)
     p.add_argument("--out", type=Path, required=True)
     p.add_argument("--stages", default=",".join(STAGES))
