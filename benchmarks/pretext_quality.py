@@ -183,8 +183,16 @@ def labels_of(method: str, targets: dict[str, Any]) -> np.ndarray:
     return np.asarray(targets[key]).astype(np.int64)
 
 
-def train(args: argparse.Namespace, method: str, seed: int, data: dict[str, Any]):
-    """Pre-train one method from scratch; returns (module, training labels, seconds per step)."""
+def train(
+    args: argparse.Namespace,
+    method: str,
+    seed: int,
+    data: dict[str, Any],
+    on_step: Any = None,
+):
+    """Pre-train one method from scratch; returns (module, training labels, seconds per step,
+    config). ``on_step(step, module, labels so far, cfg)`` is called after each step of
+    ``args.eval_at`` (snapshots of the same run; the module is put back in training mode)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -235,6 +243,11 @@ def train(args: argparse.Namespace, method: str, seed: int, data: dict[str, Any]
             if method != "occ4d":
                 seen.append(labels_of(method, batch["targets"]))
             step += 1
+            if on_step is not None and step in args.eval_at and step < args.steps:
+                pause = time.perf_counter()
+                on_step(step, module, np.concatenate(seen) if seen else np.zeros(0), cfg)
+                module.train()
+                t0 += time.perf_counter() - pause  # evaluation is not training time
             if step >= args.steps:
                 break
         epoch += 1
@@ -343,30 +356,43 @@ def _encoder_features(encoder: Any, inputs: dict[str, Any], task: Any) -> Any:
     return encoder_features(encoder, inputs, getattr(task, "encoder_output", "points"))
 
 
+def _record(
+    rows: list, args: argparse.Namespace, data: dict[str, Any], method: str, seed: int, t0: float
+) -> Any:
+    """A callback that evaluates ``method`` at a step and appends (and prints) its row."""
+
+    def record(step: int, module: Any, train_labels: Any, cfg: Any, sec: Any = None) -> None:
+        res = evaluate(method, module, cfg, data, args)
+        if method == "occ4d":
+            score, bar, n = res
+        else:
+            score, lab, occupied = res
+            prior = class_prior(train_labels, lab, occupied)
+            bar, n = {k: prior[k] for k in score}, len(lab)
+        row = {
+            "method": method,
+            "seed": seed,
+            "step": step,
+            "schedule_steps": args.steps,
+            "score": score,
+            "trivial": bar,
+            "n": n,
+            "s_per_step": sec,
+            "seconds": time.perf_counter() - t0,
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
+    return record
+
+
 def run_quality(args: argparse.Namespace, data: dict[str, Any]) -> list[dict[str, Any]]:
-    rows = []
+    rows: list[dict[str, Any]] = []
     for method in args.methods:
         for seed in args.seeds:
-            t0 = time.perf_counter()
-            module, train_labels, sec, cfg = train(args, method, seed, data)
-            res = evaluate(method, module, cfg, data, args)
-            if method == "occ4d":
-                score, bar, n = res
-            else:
-                score, lab, occupied = res
-                prior = class_prior(train_labels, lab, occupied)
-                bar, n = {k: prior[k] for k in score}, len(lab)
-            row = {
-                "method": method,
-                "seed": seed,
-                "score": score,
-                "trivial": bar,
-                "n": n,
-                "s_per_step": sec,
-                "seconds": time.perf_counter() - t0,
-            }
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            record = _record(rows, args, data, method, seed, time.perf_counter())
+            module, train_labels, sec, cfg = train(args, method, seed, data, record)
+            record(args.steps, module, train_labels, cfg, sec)
     return rows
 
 
@@ -448,11 +474,12 @@ def coverage(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 def summarise(rows: list[dict[str, Any]]) -> list[str]:
     lines = [
-        f"{'method':<6} {'metric':<13} {'model (mean +- sd over seeds)':>30} {'trivial':>9} "
-        f"{'beats':>6} {'s/step':>7}"
+        f"{'method':<8} {'step':>5} {'metric':<13} {'model (mean +- sd over seeds)':>30} "
+        f"{'trivial':>9} {'beats':>6} {'s/step':>7}"
     ]
-    for method in dict.fromkeys(r["method"] for r in rows):
-        rs = [r for r in rows if r["method"] == method]
+    for method, step in dict.fromkeys((r["method"], r.get("step")) for r in rows):
+        rs = [r for r in rows if r["method"] == method and r.get("step") == step]
+        timed = [r["s_per_step"] for r in rows if r["method"] == method and r["s_per_step"]]
         for metric in rs[0]["score"]:
             v = [r["score"][metric] for r in rs]
             bar = [float(r["trivial"][metric]) for r in rs]
@@ -460,9 +487,10 @@ def summarise(rows: list[dict[str, Any]]) -> list[str]:
             wins = sum((a < b) if lower else (a > b) for a, b in zip(v, bar, strict=True))
             sd = statistics.stdev(v) if len(v) > 1 else 0.0
             lines.append(
-                f"{method:<6} {metric:<13} {statistics.mean(v):>21.4f} +- {sd:.4f} "
+                f"{method:<8} {step if step is not None else '':>5} {metric:<13} "
+                f"{statistics.mean(v):>21.4f} +- {sd:.4f} "
                 f"{statistics.mean(bar):>9.4f} {wins:>3}/{len(v):<2} "
-                f"{statistics.mean(r['s_per_step'] for r in rs):>7.2f}"
+                f"{statistics.mean(timed) if timed else float('nan'):>7.2f}"
             )
     return lines
 
@@ -471,7 +499,13 @@ def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     p.add_argument("--methods", default=",".join(METHODS))
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=200, help="optimiser steps (the schedule's length)")
+    p.add_argument(
+        "--eval-at",
+        default="",
+        help="also evaluate after these steps of the same run (e.g. 200 with --steps 250: a "
+        "snapshot of the longer schedule, its learning rate not yet decayed)",
+    )
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--preset", default="nuscenes-small")
     p.add_argument("--keyframes", type=int, default=14, help="keyframes per street")
@@ -494,6 +528,9 @@ def main() -> None:
     args = p.parse_args()
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     args.seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
+    args.eval_at = {int(s) for s in args.eval_at.split(",") if s.strip()}
+    if any(not 0 < s < args.steps for s in args.eval_at):
+        p.error(f"--eval-at {sorted(args.eval_at)}: each step must lie in 1..{args.steps - 1}")
     unknown = set(args.methods) - set(METHODS)
     if unknown:
         p.error(f"unknown methods {sorted(unknown)}; choose from {', '.join(METHODS)}")
