@@ -278,3 +278,43 @@ def test_world_has_every_kind_of_motion():
         hesitating += int(((sp.min(1) > 0.375) & (sp.max(1) < 1.0) & (sp.max(1) > 0)).sum())
         still += int((sp.max(1) == 0).sum())
     assert turning >= 2 and stop_go >= 3 and hesitating >= 5 and still >= 30
+
+
+def test_intensity_follows_the_incidence_angle_and_nothing_else_moves(monkeypatch):
+    """With the incidence factor switched off (floor 1) the same returns come back; the ratio of
+    the two intensities of a road return is ``floor + (1 - floor) |cos theta|``, theta between the
+    beam and the road plane's normal fitted to the points (an independent reference)."""
+    import topmos.data.simulator.caster as caster
+
+    shaded = simulate_sequence("nuscenes-small", 1, seed=5)[0]
+    monkeypatch.setattr(caster, "INCIDENCE_FLOOR", 1.0)
+    flat = simulate_sequence("nuscenes-small", 1, seed=5)[0]
+    assert np.array_equal(shaded.points, flat.points)
+    assert np.array_equal(shaded.semantic, flat.semantic)
+    road = (shaded.semantic == Cls.ROAD) & (flat.intensity < 255) & (flat.intensity > 1)
+    p = shaded.points_world()[road]
+    A = np.column_stack([p[:, 0], np.ones(len(p))])
+    (slope, _), *_ = np.linalg.lstsq(A, p[:, 2], rcond=None)
+    normal = np.array([-slope, 0.0, 1.0]) / np.hypot(slope, 1.0)
+    u = p - shaded.pose[:3, 3]
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    floor = 0.2
+    expect = floor + (1 - floor) * np.abs(u @ normal)
+    ratio = shaded.intensity[road].astype(np.float64) / flat.intensity[road]
+    # float32 intensities, 2 cm range noise in the direction of the fitted points
+    np.testing.assert_allclose(ratio, expect, rtol=2e-3, atol=2e-3)
+    assert expect.min() < 0.4 and expect.max() > 0.6  # grazing far road and steep near road
+
+
+def test_intensity_depends_on_range_and_material():
+    """Far returns of one material are darker than near ones; lane markings and buildings are
+    brighter than asphalt at the same incidence and range."""
+    s = simulate_sequence("nuscenes-small", 1, seed=5)[0]
+    r = np.linalg.norm(s.points, axis=1)
+    for c in (Cls.BUILDING, Cls.CAR):
+        m = s.semantic == c
+        near, far = m & (r < np.median(r[m])), m & (r >= np.median(r[m]))
+        assert s.intensity[near].mean() > s.intensity[far].mean(), c
+    road = s.semantic == Cls.ROAD
+    bld = (s.semantic == Cls.BUILDING) & (r < 25)
+    assert s.intensity[bld].mean() > 2 * s.intensity[road & (r < 25)].mean()

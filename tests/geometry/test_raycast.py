@@ -3,7 +3,9 @@ import pytest
 
 from topmos.geometry.raycast import (
     box_corners,
+    box_normals,
     cylinder_corners,
+    cylinder_normals,
     grid_candidates,
     nearest_hits,
     ray_box_pairs,
@@ -163,3 +165,17 @@ def test_grid_candidates_column_window_restricts_pairs():
     ray_x, prim_x = grid_candidates(corners, el, n_cols, col_window=wrap)
     assert set((ray_x[prim_x == 0] // len(el)).tolist()) == {35}
     assert set((ray_x[prim_x == 1] // len(el)).tolist()) == {9}
+
+
+def test_surface_normals_at_hand_computed_points():
+    # a 4 x 2 x 1 box (half 2, 1, 0.5) turned by 90 degrees: its local +x face looks along +y
+    c, h, yaw = np.array([[10.0, 0.0, 0.5]]), np.array([[2.0, 1.0, 0.5]]), np.array([np.pi / 2])
+    pts = np.array([[10.3, 2.0, 0.4], [11.0, -0.5, 0.2], [9.8, 0.1, 1.0]])
+    n = box_normals(pts, np.repeat(c, 3, 0), np.repeat(h, 3, 0), np.repeat(yaw, 3))
+    np.testing.assert_allclose(n, [[0, 1, 0], [1, 0, 0], [0, 0, 1]], atol=1e-12)
+    # a cylinder of radius 0.5 at (3, 4) from z 0 to 2: side, top cap, bottom cap
+    pts = np.array([[3.0, 3.5, 1.0], [3.1, 4.1, 2.0], [3.0, 4.2, 0.0]])
+    n = cylinder_normals(
+        pts, np.array([[3.0, 4.0]] * 3), np.full(3, 0.5), np.zeros(3), np.full(3, 2.0)
+    )
+    np.testing.assert_allclose(n, [[0, -1, 0], [0, 0, 1], [0, 0, -1]], atol=1e-12)

@@ -107,6 +107,51 @@ def ray_cylinder_pairs(
     return t
 
 
+def box_normals(
+    points: np.ndarray, center: np.ndarray, half: np.ndarray, yaw: np.ndarray
+) -> np.ndarray:
+    """(N, 3) outward unit normals of upright boxes at points on (or near) their surface.
+
+    points, center, half: (N, 3); yaw: (N,). The face is the box axis along which the point lies
+    furthest out relative to the half extent (exact on the surface)."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    d = np.asarray(points, np.float64) - center
+    local = np.stack([c * d[:, 0] + s * d[:, 1], -s * d[:, 0] + c * d[:, 1], d[:, 2]], 1)
+    rel = np.abs(local) / np.maximum(half, _EPS)
+    axis = np.argmax(rel, axis=1)
+    sign = np.sign(local[np.arange(len(local)), axis])
+    sign[sign == 0] = 1.0
+    n_local = np.zeros_like(local)
+    n_local[np.arange(len(local)), axis] = sign
+    # rotate back by +yaw
+    return np.stack(
+        [
+            c * n_local[:, 0] - s * n_local[:, 1],
+            s * n_local[:, 0] + c * n_local[:, 1],
+            n_local[:, 2],
+        ],
+        1,
+    )
+
+
+def cylinder_normals(
+    points: np.ndarray, center_xy: np.ndarray, radius: np.ndarray, z0: np.ndarray, z1: np.ndarray
+) -> np.ndarray:
+    """(N, 3) outward unit normals of vertical cylinders at points on (or near) their surface:
+    a cap's (0, 0, +-1) where the point is nearer a cap plane than the side, else radial."""
+    p = np.asarray(points, np.float64)
+    dx, dy = p[:, 0] - center_xy[:, 0], p[:, 1] - center_xy[:, 1]
+    rho = np.hypot(dx, dy)
+    d_side = np.abs(rho - radius)
+    d_top, d_bot = np.abs(p[:, 2] - z1), np.abs(p[:, 2] - z0)
+    cap = np.minimum(d_top, d_bot) < d_side
+    inv = 1.0 / np.maximum(rho, _EPS)
+    out = np.stack([dx * inv, dy * inv, np.zeros_like(rho)], 1)
+    out[cap] = 0.0
+    out[cap, 2] = np.where(d_top[cap] <= d_bot[cap], 1.0, -1.0)
+    return out
+
+
 def _dense(fn, origins: np.ndarray, dirs: np.ndarray, params: tuple, chunk: int) -> np.ndarray:
     origins = np.broadcast_to(np.asarray(origins, np.float64), dirs.shape)
     m = len(params[0])

@@ -8,6 +8,13 @@ elevation x azimuth grid is cast from the sensor origin against the ground heigh
 static and dynamic primitives (broad phase by azimuth/elevation window) and the ego body; the
 nearest hit wins (occlusion). Then range noise, random drop-out, min/max range and a weak-return
 cut for dark far surfaces are applied.
+
+Intensity: the surface's reflectivity (per material class; painted road markings brighter) x a
+per-return texture factor x a range falloff x an incidence factor
+``INCIDENCE_FLOOR + (1 - INCIDENCE_FLOOR) |cos theta|`` (theta between the beam and the surface
+normal: box faces, cylinder sides and caps, the sloped ground plane; curb faces count as level
+ground, the ego body as facing the sensor). The incidence factor draws no random numbers and does
+not enter the weak-return cut, so point positions are independent of it.
 """
 
 from __future__ import annotations
@@ -29,7 +36,9 @@ from topmos.data.simulator.world import (
 )
 from topmos.geometry.raycast import (
     box_corners,
+    box_normals,
     cylinder_corners,
+    cylinder_normals,
     grid_candidates,
     nearest_hits,
     ray_box_pairs,
@@ -38,6 +47,8 @@ from topmos.geometry.raycast import (
 
 #: reflectivity of painted lane markings
 MARKING_REFLECTIVITY = 0.75
+#: share of a surface's intensity left at grazing incidence (Lambertian ``|cos theta|`` above it)
+INCIDENCE_FLOOR = 0.2
 #: returns whose reflectivity x (1 - (r / max_range)^2) falls below this are lost (weak echo)
 WEAK_RETURN = 0.012
 
@@ -259,6 +270,7 @@ class Caster:
         hp = o + dirs_w[from_gnd] * t[from_gnd, None]
         g_refl = np.array([np.mean(REFLECTIVITY.get(c, (0.2, 0.2))) for c in range(len(Cls))])
         refl[from_gnd] = g_refl[cls_gnd[from_gnd]]
+        prim = np.where(from_obj, k_obj, -1)  # the primitive each object return comes from
         mark = (cls_gnd[from_gnd] == Cls.ROAD) & w.ground.marking(hp[:, 0], hp[:, 1])
         refl[np.flatnonzero(from_gnd)[mark]] = MARKING_REFLECTIVITY
         cls[from_ego] = Cls.EGO
@@ -277,6 +289,7 @@ class Caster:
                 inst[ray_i[near]] = lab_inst[k_near[near]]
                 mos[ray_i[near]] = lab_mos[k_near[near]]
                 refl[ray_i[near]] = lab_refl[k_near[near]]
+                prim[ray_i[near]] = k_near[near]
 
         # --- sensor effects ---
         rng = np.random.default_rng([w.seed, 1, index])
@@ -288,13 +301,17 @@ class Caster:
         keep &= refl * falloff >= WEAK_RETURN
         idx = np.flatnonzero(keep)
         texture = np.exp(rng.normal(0.0, 0.15, n_rays))
-        inten = np.clip(refl * texture * (0.6 + 0.4 * falloff), 0.0, 1.0) * s.intensity_scale
+        incidence = self._incidence(
+            idx, dirs_w, t, prim, from_ego, (b_center, b_half, b_yaw), (c_xy, c_r, c_z0, c_z1), o
+        )
+        shade = (refl * texture * (0.6 + 0.4 * falloff))[idx] * incidence
+        inten = np.clip(shade, 0.0, 1.0) * s.intensity_scale
         points = (self.dirs_s[idx] * r[idx, None]).astype(np.float32)
 
         boxes = self._boxes(state, o, pose, reach)
         return Scan(
             points=points,
-            intensity=inten[idx].astype(np.float32),
+            intensity=inten.astype(np.float32),
             timestamp=float(time),
             pose=pose,
             semantic=cls[idx],
@@ -305,6 +322,39 @@ class Caster:
             name=name,
             extras={"ring": (idx % self.n_b).astype(np.int16)},
         )
+
+    def _incidence(
+        self,
+        idx: np.ndarray,
+        dirs_w: np.ndarray,
+        t: np.ndarray,
+        prim: np.ndarray,
+        from_ego: np.ndarray,
+        boxes: tuple[np.ndarray, ...],
+        cyls: tuple[np.ndarray, ...],
+        o: np.ndarray,
+    ) -> np.ndarray:
+        """(len(idx),) ``INCIDENCE_FLOOR + (1 - INCIDENCE_FLOOR) |cos theta|`` of the kept rays
+        ``idx`` (world directions ``dirs_w``, noiseless ranges ``t``, primitive ``prim``: box
+        rows, then cylinder rows, -1 ground or ego body; ``from_ego`` (R,) the ego body's returns)."""
+        b_center, b_half, b_yaw = boxes
+        c_xy, c_r, c_z0, c_z1 = cyls
+        nbox = len(b_center)
+        d = dirs_w[idx]
+        k = prim[idx]
+        hp = o + d * t[idx, None]
+        normal = np.zeros_like(d)
+        slope = self.w.ground.slope
+        normal[:] = np.array([-slope, 0.0, 1.0]) / np.hypot(slope, 1.0)  # ground plane
+        isb = (k >= 0) & (k < nbox)
+        kb = k[isb]
+        normal[isb] = box_normals(hp[isb], b_center[kb], b_half[kb], b_yaw[kb])
+        isc = k >= nbox
+        kc = k[isc] - nbox
+        normal[isc] = cylinder_normals(hp[isc], c_xy[kc], c_r[kc], c_z0[kc], c_z1[kc])
+        cos = np.abs(np.sum(normal * d, axis=1))
+        cos[from_ego[idx]] = 1.0  # the ego body's shape is not modelled for shading
+        return INCIDENCE_FLOOR + (1.0 - INCIDENCE_FLOOR) * cos
 
     def _mixed_pixels(
         self,
