@@ -47,6 +47,9 @@ from typing import Any
 import numpy as np
 
 METHODS = ("top", "also", "occ4d", "uno")
+#: variants: name -> (pre-training method, what differs); ``also_own``: ALSO with its own encoder
+#: input for the preset's layout (nuScenes: intensity; KITTI: xyz + intensity)
+VARIANTS = {"also_own": "also"}
 
 
 # -- trivial predictors (numpy; no model, no topmos torch code) --------------------------------
@@ -137,10 +140,21 @@ def last_observed_depth(
 
 
 # -- the runs ----------------------------------------------------------------------------------
+def layout_of(preset: str) -> str:
+    """The dataset layout a simulator preset writes (``nuscenes*``: nuScenes, else KITTI)."""
+    return "nuscenes" if preset.startswith("nuscenes") else "kitti"
+
+
 def method_overrides(args: argparse.Namespace, method: str) -> list[str]:
     """Every method gets the same data, window, encoder and batch; the dense ones their future
-    horizon = the window's."""
-    sets = [
+    horizon = the window's; a variant its method and its difference."""
+    variant, method = method, VARIANTS.get(method, method)
+    sets = [f"method={method}"]
+    if variant == "also_own":
+        from topmos.pretext.also import also_own_inputs
+
+        sets.append(f"model.input_features={also_own_inputs(layout_of(args.preset))}")
+    sets += [
         f"data.window.n_input={args.n_input}",
         f"data.window.n_past={args.n_adjacent}",
         f"data.window.n_future={args.n_adjacent}",
@@ -201,9 +215,8 @@ def train(
     from topmos.training.module import PretrainModule
     from topmos.training.schedule import warmup_cosine
 
-    cfg = build(
-        "pretrain", "cpu-small", overrides=[*method_overrides(args, method), f"method={method}"]
-    )
+    cfg = build("pretrain", "cpu-small", overrides=method_overrides(args, method))
+    method = VARIANTS.get(method, method)
     torch.manual_seed(seed)
     module = PretrainModule(cfg)
     task = module.task
@@ -273,6 +286,7 @@ def eval_samples(cfg: Any, data: dict[str, Any], per_street: int) -> list[Any]:
 
 def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: argparse.Namespace):
     """The method's score and its trivial predictor's on the held-out keyframes."""
+    method = VARIANTS.get(method, method)
     import torch
 
     from topmos.geometry.augment import Augmentation
@@ -291,6 +305,7 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
         item = {
             "points": sample.input_points.astype(np.float32),
             "time": sample.input_time.astype(np.int64),
+            "intensity": getattr(sample, "input_intensity", None),
             "n_current": sample.n_current,
             "key": (sample.sequence, sample.index),
         }
@@ -363,7 +378,7 @@ def _record(
 
     def record(step: int, module: Any, train_labels: Any, cfg: Any, sec: Any = None) -> None:
         res = evaluate(method, module, cfg, data, args)
-        if method == "occ4d":
+        if VARIANTS.get(method, method) == "occ4d":
             score, bar, n = res
         else:
             score, lab, occupied = res
@@ -372,6 +387,7 @@ def _record(
         row = {
             "method": method,
             "seed": seed,
+            "input_features": cfg.model.input_features,
             "step": step,
             "schedule_steps": args.steps,
             "score": score,
@@ -497,7 +513,11 @@ def summarise(rows: list[dict[str, Any]]) -> list[str]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument(
+        "--methods",
+        default=",".join(METHODS),
+        help=f"of {', '.join((*METHODS, *VARIANTS))} (also_own: ALSO with its own inputs)",
+    )
     p.add_argument("--seeds", default="0,1,2")
     p.add_argument("--steps", type=int, default=200, help="optimiser steps (the schedule's length)")
     p.add_argument(
@@ -531,9 +551,11 @@ def main() -> None:
     args.eval_at = {int(s) for s in args.eval_at.split(",") if s.strip()}
     if any(not 0 < s < args.steps for s in args.eval_at):
         p.error(f"--eval-at {sorted(args.eval_at)}: each step must lie in 1..{args.steps - 1}")
-    unknown = set(args.methods) - set(METHODS)
+    unknown = set(args.methods) - set(METHODS) - set(VARIANTS)
     if unknown:
-        p.error(f"unknown methods {sorted(unknown)}; choose from {', '.join(METHODS)}")
+        p.error(
+            f"unknown methods {sorted(unknown)}; choose from {', '.join((*METHODS, *VARIANTS))}"
+        )
 
     import torch
 

@@ -2,9 +2,9 @@
 
 from __future__ import annotations
 
-from typing import Literal
+from typing import Any, Literal
 
-from pydantic import field_validator
+from pydantic import field_validator, model_validator
 
 from topmos.config.base import Config
 
@@ -16,21 +16,52 @@ CHANNEL_PLANS: dict[str, tuple[int, tuple[int, ...]]] = {
 }
 
 
+#: the encoder's input features per point (a voxel gets the mean over its points) and their
+#: channels: ``constant`` 0.5 (the paper, 4DMOS); ``intensity`` in [0, 1]; ``xyz_intensity`` the
+#: point's x, y, z in metres in the (augmented) current sensor frame, then the intensity
+INPUT_CHANNELS: dict[str, int] = {"constant": 1, "intensity": 1, "xyz_intensity": 4}
+InputFeatures = Literal["constant", "intensity", "xyz_intensity"]
+
+
 class EncoderConfig(Config):
-    """Encoder settings. ``stem_channels`` / ``planes`` override the named ``plan`` when given."""
+    """Encoder settings. ``stem_channels`` / ``planes`` override the named ``plan`` when given.
+
+    ``input_features`` (:data:`INPUT_CHANNELS`) fixes ``in_channels``; fine-tuning, evaluation
+    and prediction take it from the checkpoint or export they start from.
+    """
 
     engine: Literal["spconv", "torch", "auto"] = "auto"
     voxel_size: float = 0.1
     plan: Literal["paper", "4dmos", "tiny"] = "paper"
     stem_channels: int | None = None
     planes: list[int] | None = None
-    in_channels: int = 1
+    input_features: InputFeatures = "constant"
+    in_channels: int = 1  # set by input_features
     out_dim: int = 128
     bn_momentum: float = 0.1
     # time extent of the stem kernel (5, 5, 5, t) and of the down/up kernels (2, 2, 2, t): 1 and 1
     # as 4DMOS's MinkUNet; the TOP authors' code has 5 and 2 (a 5^4 stem, 2^4 down/up)
     stem_time_kernel: Literal[1, 3, 5] = 1
     updown_time_kernel: Literal[1, 2] = 1
+
+    @model_validator(mode="before")
+    @classmethod
+    def _channels_of_inputs(cls, data: Any) -> Any:
+        if not isinstance(data, dict):
+            return data
+        kind = data.get("input_features", "constant")
+        if kind not in INPUT_CHANNELS:
+            return data  # the Literal reports it
+        want = INPUT_CHANNELS[kind]
+        given = data.get("in_channels")
+        if given is None:
+            return {**data, "in_channels": want}
+        if given != want:
+            raise ValueError(
+                f"in_channels={given} does not fit input_features={kind!r} ({want} channel"
+                f"{'s' if want > 1 else ''}); set input_features only"
+            )
+        return data
 
     @field_validator("planes")
     @classmethod

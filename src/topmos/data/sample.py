@@ -7,7 +7,8 @@ For scan index ``k`` of a sequence, :class:`SampleBuilder` returns a :class:`Sam
 * the encoder input: the ``n_input`` scans ``k, k - s, ..., k - (n_input - 1) s`` (``s`` =
   ``stride``) stacked as ``input_points`` (M, 3) float32 with ``input_time`` (M,) int16 =
   0 for the current scan, -1, -2, ... for earlier ones (in units of ``stride`` scan steps). The
-  first ``len(current)`` rows are exactly ``current.points`` in the same order;
+  first ``len(current)`` rows are exactly ``current.points`` in the same order; and their
+  ``input_intensity`` (M,) float32 in [0, 1] (:func:`unit_intensity` of each scan);
 * ``adjacent``: the ``n_past`` scans before and ``n_future`` scans after ``k`` (same stride) with
   their sensor origins in the current frame: the pre-training targets.
 
@@ -42,6 +43,16 @@ from topmos.data.scan import Scan, Sequence
 Crop = Box | tuple[tuple[float, float], tuple[float, float], tuple[float, float]]
 
 
+def unit_intensity(intensity: np.ndarray, divisor: float | None = None) -> np.ndarray:
+    """(N,) float32 intensity in [0, 1]: nuScenes' 0..255 divided by 255, KITTI's remission
+    (already in [0, 1]) as it is. ``divisor`` None: per scan, 255 if any value exceeds 1, else 1
+    (the rule of ALSO's intensity target)."""
+    inten = np.asarray(intensity, np.float32)
+    if divisor is None:
+        divisor = 255.0 if len(inten) and float(inten.max()) > 1.0 else 1.0
+    return np.clip(inten / np.float32(divisor), 0.0, 1.0).astype(np.float32)
+
+
 @dataclass
 class AdjacentScan:
     """A past or future scan expressed in the current sensor frame.
@@ -68,6 +79,7 @@ class Sample4D:
     input_points: np.ndarray
     input_time: np.ndarray
     adjacent: list[AdjacentScan]
+    input_intensity: np.ndarray | None = None  # (M,) float32 in [0, 1]; None: not loaded
 
     @property
     def n_current(self) -> int:
@@ -205,9 +217,9 @@ class SampleBuilder:
         scan (``min_range``, ``ego_box``, ``crop``)."""
         return own_frame_mask(points, self.min_range, self.ego_box) & crop_mask(points, self.crop)
 
-    def _scan(self, i: int) -> tuple[Scan, np.ndarray, np.ndarray]:
-        """Scan ``i``, its own-frame mask (min range, ego box) and its kept points as a (3, N)
-        float32 array (cached).
+    def _scan(self, i: int) -> tuple[Scan, np.ndarray, np.ndarray, np.ndarray]:
+        """Scan ``i``, its own-frame mask (min range, ego box), its kept points as a (3, N)
+        float32 array and their (N,) :func:`unit_intensity` (cached).
 
         The transposed copy makes the per-sample transform a (3,3)@(3,N) product and the crop
         tests run on contiguous rows (several times faster than on (N, 3) columns).
@@ -220,16 +232,18 @@ class SampleBuilder:
         self.loads += 1
         keep = own_frame_mask(scan.points, self.min_range, self.ego_box)
         pts = scan.points if keep.all() else scan.points[keep]
-        entry = (scan, keep, np.ascontiguousarray(pts.T))
+        inten = unit_intensity(scan.intensity)
+        entry = (scan, keep, np.ascontiguousarray(pts.T), inten if keep.all() else inten[keep])
         self._cache[i] = entry
         while len(self._cache) > self.cache_size:
             self._cache.popitem(last=False)
         return entry
 
-    def _in_current(self, j: int, cur_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def _in_current(self, j: int, cur_inv: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(Nj, 3) float32 points of scan j (own-frame filtered, cropped) in the current frame,
-        and that scan's (3,) float64 sensor origin in the current frame."""
-        _, _, pts_t = self._scan(j)
+        that scan's (3,) float64 sensor origin in the current frame and the points' (Nj,)
+        :func:`unit_intensity`."""
+        _, _, pts_t, inten = self._scan(j)
         T = cur_inv @ self._poses[j]  # sensor j -> current sensor, float64
         out = T[:3, :3].astype(np.float32) @ pts_t
         out += T[:3, 3].astype(np.float32)[:, None]
@@ -238,7 +252,8 @@ class SampleBuilder:
             x, y, z = out
             m = (x >= x0) & (x <= x1) & (y >= y0) & (y <= y1) & (z >= z0) & (z <= z1)
             out = out[:, m]
-        return np.ascontiguousarray(out.T), T[:3, 3].copy()
+            inten = inten[m]
+        return np.ascontiguousarray(out.T), T[:3, 3].copy(), inten
 
     def __getitem__(self, k: int) -> Sample4D:
         n = len(self)
@@ -248,26 +263,29 @@ class SampleBuilder:
             raise IndexError(
                 f"sequence {self.sequence.name!r}: sample {k} out of range (0..{n - 1})"
             )
-        scan, keep, _ = self._scan(k)
-        current = scan.select(keep & crop_mask(scan.points, self.crop))
+        scan, keep, _, _ = self._scan(k)
+        in_current = keep & crop_mask(scan.points, self.crop)
+        current = scan.select(in_current)
         cur_inv = np.linalg.inv(self._poses[k])
 
         parts = [current.points]
         times = [np.zeros(len(current), np.int16)]
+        intens = [unit_intensity(scan.intensity)[in_current]]
         for t in range(1, self.n_input):
             j = k - t * self.stride
             if j < 0:
                 break
-            pts, _ = self._in_current(j, cur_inv)
+            pts, _, inten = self._in_current(j, cur_inv)
             parts.append(pts)
             times.append(np.full(len(pts), -t, np.int16))
+            intens.append(inten)
 
         adjacent: list[AdjacentScan] = []
         for off in [*range(-self.n_past, 0), *range(1, self.n_future + 1)]:
             j = k + off * self.stride
             if not 0 <= j < n:
                 continue
-            pts, origin = self._in_current(j, cur_inv)
+            pts, origin, _ = self._in_current(j, cur_inv)
             adjacent.append(AdjacentScan(pts, origin, off, float(self._times[j] - self._times[k])))
 
         return Sample4D(
@@ -277,6 +295,7 @@ class SampleBuilder:
             input_points=np.ascontiguousarray(np.concatenate(parts), dtype=np.float32),
             input_time=np.concatenate(times),
             adjacent=adjacent,
+            input_intensity=np.concatenate(intens),
         )
 
     def __iter__(self):

@@ -1,8 +1,9 @@
 """The batched 4D input every network of topmos takes (encoder, pre-training, MOS).
 
 :func:`collate_inputs` stacks data-loader items (``points`` (M_b, 3) float32, ``time`` (M_b,)
-int, ``n_current`` = N_b, ``key``) into one batch: ``points`` (M, 3) float32, ``time_index``
-(M,) int64, ``batch_index`` (M,) int64, ``current_index`` (sum N_b,) int64 rows of every
+int, ``n_current`` = N_b, ``key``, optionally ``intensity`` (M_b,) float32 in [0, 1]) into one
+batch: ``points`` (M, 3) float32, ``intensity`` (M,) float32 (when every item has it),
+``time_index`` (M,) int64, ``batch_index`` (M,) int64, ``current_index`` (sum N_b,) int64 rows of every
 sample's current points (sample 0's first: the order the pre-training targets and the MOS labels
 assume; each item's first N_b rows are its current scan), ``n_current`` (B,) int64 and ``keys``.
 """
@@ -23,7 +24,7 @@ def collate_inputs(items: list[dict[str, Any]]) -> dict[str, Any]:
     current = np.concatenate(
         [s + np.arange(n, dtype=np.int64) for s, n in zip(starts, n_cur, strict=True)]
     )
-    return {
+    out = {
         "points": torch.from_numpy(np.concatenate([it["points"] for it in items])),
         "time_index": torch.from_numpy(np.concatenate([it["time"] for it in items])),
         "batch_index": torch.repeat_interleave(
@@ -33,3 +34,9 @@ def collate_inputs(items: list[dict[str, Any]]) -> dict[str, Any]:
         "n_current": torch.tensor(n_cur, dtype=torch.long),
         "keys": [it["key"] for it in items],
     }
+    if all(it.get("intensity") is not None for it in items):
+        inten = [np.asarray(it["intensity"], np.float32) for it in items]
+        if any(len(a) != n for a, n in zip(inten, sizes, strict=True)):
+            raise ValueError("collate_inputs: an item's intensity and points differ in length")
+        out["intensity"] = torch.from_numpy(np.concatenate(inten))
+    return out

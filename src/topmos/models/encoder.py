@@ -2,7 +2,7 @@
 
 Layer plan, with ``stem`` = stem width and ``p0..p7`` the channel plan:
 
-* stem: SubM conv (5, 5, 5, 1), 1 -> stem, BN, ReLU                                  (stride 1)
+* stem: SubM conv (5, 5, 5, 1), in_channels -> stem, BN, ReLU                        (stride 1)
 * 4 down levels l = 1..4: conv k = s = (2, 2, 2, 1), BN, ReLU, then a residual BasicBlock
   (two SubM 3^4 convs + BN, a 1x1 Linear + BN shortcut when the width changes)
   widths: stem -> p0, p0 -> p1, p1 -> p2, p2 -> p3                                    (stride 2..16)
@@ -31,7 +31,7 @@ from torch import Tensor, nn
 
 from topmos.config.model import EncoderConfig
 from topmos.models import engine as E
-from topmos.models.voxelize import Voxels, voxelize
+from topmos.models.voxelize import Voxels, point_features, voxelize
 
 LEVELS = 4
 EXPORT_FORMAT = "topmos.encoder"
@@ -133,8 +133,15 @@ class SparseUNet4D(nn.Module):
         self.final = nn.Linear(p[7], cfg.out_dim)
 
     # -- voxel level -------------------------------------------------------------------------
-    def voxelize(self, points: Tensor, time_index: Tensor, batch_index: Tensor) -> Voxels:
-        """Voxelize with this encoder's voxel size; features in the encoder's parameter dtype."""
+    def voxelize(
+        self,
+        points: Tensor,
+        time_index: Tensor,
+        batch_index: Tensor,
+        intensity: Tensor | None = None,
+    ) -> Voxels:
+        """Voxelize with this encoder's voxel size and input features (``config.input_features``;
+        ``intensity`` (M,) in [0, 1] where they need it); features in the parameter dtype."""
         return voxelize(
             points,
             time_index,
@@ -142,6 +149,7 @@ class SparseUNet4D(nn.Module):
             voxel_size=self.config.voxel_size,
             levels=LEVELS,
             dtype=self.final.weight.dtype,
+            features=point_features(self.config.input_features, points, intensity),
         )
 
     def forward_voxels(
@@ -174,9 +182,15 @@ class SparseUNet4D(nn.Module):
         return torch.addmm(self.final.bias, feats, self.final.weight.t().contiguous())
 
     # -- point level -------------------------------------------------------------------------
-    def forward(self, points: Tensor, time_index: Tensor, batch_index: Tensor) -> Tensor:
+    def forward(
+        self,
+        points: Tensor,
+        time_index: Tensor,
+        batch_index: Tensor,
+        intensity: Tensor | None = None,
+    ) -> Tensor:
         """(M, out_dim) features of every input point (points of one voxel share features)."""
-        vox = self.voxelize(points, time_index, batch_index)
+        vox = self.voxelize(points, time_index, batch_index, intensity)
         return self.forward_voxels(vox).index_select(0, vox.point_to_voxel)
 
     def forward_rows(
@@ -186,22 +200,28 @@ class SparseUNet4D(nn.Module):
         batch_index: Tensor,
         rows: Tensor,
         final: bool = True,
+        intensity: Tensor | None = None,
     ) -> Tensor:
         """(len(rows), out_dim) features of the input points ``rows`` (e.g. the current scans'
         points of a batch, what the point-wise heads classify), in the order given;
         ``final=False``: the last block's (len(rows), p7) features (see :meth:`forward_voxels`)."""
-        vox = self.voxelize(points, time_index, batch_index)
+        vox = self.voxelize(points, time_index, batch_index, intensity)
         # the final Linear on the requested points' voxels only (12 % of a cpu-small MOS step)
         return self.forward_voxels(vox, vox.point_to_voxel.index_select(0, rows.long()), final)
 
     def forward_current(
-        self, points: Tensor, time_index: Tensor, batch_index: Tensor, current: int = 0
+        self,
+        points: Tensor,
+        time_index: Tensor,
+        batch_index: Tensor,
+        current: int = 0,
+        intensity: Tensor | None = None,
     ) -> tuple[Tensor, Tensor]:
         """Features of the current scan's points only: ``(F (N_t0, out_dim), point_ids (N_t0,))``.
 
         ``point_ids`` index the input points with ``time_index == current`` (input order).
         """
-        vox = self.voxelize(points, time_index, batch_index)
+        vox = self.voxelize(points, time_index, batch_index, intensity)
         ids = torch.nonzero(time_index == current, as_tuple=False).squeeze(1)
         return self.forward_voxels(vox, vox.point_to_voxel.index_select(0, ids)), ids
 

@@ -60,9 +60,14 @@ class MOSNet(nn.Module):
         self.head = MOSHead(in_dim, head)
 
     def forward(
-        self, points: Tensor, time_index: Tensor, batch_index: Tensor, current_index: Tensor
+        self,
+        points: Tensor,
+        time_index: Tensor,
+        batch_index: Tensor,
+        current_index: Tensor,
+        intensity: Tensor | None = None,
     ) -> Tensor:
         feats = self.encoder.forward_rows(
-            points, time_index, batch_index, current_index, final=self.on_final
+            points, time_index, batch_index, current_index, final=self.on_final, intensity=intensity
         )  # (N, d) or (N, p7)
         return self.head(feats)

@@ -72,9 +72,18 @@ class SemsegNet(nn.Module):
         return self.head.num_classes
 
     def forward(
-        self, points: Tensor, time_index: Tensor, batch_index: Tensor, current_index: Tensor
+        self,
+        points: Tensor,
+        time_index: Tensor,
+        batch_index: Tensor,
+        current_index: Tensor,
+        intensity: Tensor | None = None,
     ) -> Tensor:
-        return self.head(self.encoder.forward_rows(points, time_index, batch_index, current_index))
+        return self.head(
+            self.encoder.forward_rows(
+                points, time_index, batch_index, current_index, intensity=intensity
+            )
+        )
 
 
 def logits_to_labels(logits: Tensor) -> Tensor:

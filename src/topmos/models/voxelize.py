@@ -7,7 +7,8 @@ any sign convention) and the sample's batch index (M,) int in ``[0, B)``.
 x, y, z are quantised as ``floor(p / voxel_size)``; t is kept at a resolution of 1 scan. Each
 coordinate is shifted by a grid-aligned minimum (a multiple of ``2**levels`` for x, y, z) so all
 indices are non-negative while the down-sampling grid stays fixed in the metric frame. Every voxel
-gets the constant input feature 0.5 (as 4DMOS and the paper).
+gets the constant input feature 0.5 (as 4DMOS and the paper), or, given per-point input features
+(:func:`point_features`), the mean of its points' features.
 """
 
 from __future__ import annotations
@@ -22,12 +23,39 @@ from topmos.models.spconv_compat import round_spatial_shape
 INPUT_FEATURE = 0.5
 
 
+def point_features(kind: str, points: Tensor, intensity: Tensor | None = None) -> Tensor | None:
+    """(M, C) per-point encoder input of ``kind`` (``EncoderConfig.input_features``), or None for
+    ``constant`` (every voxel 0.5).
+
+    ``intensity``: (M,) in [0, 1] (``Sample4D.input_intensity``); ``xyz_intensity`` puts the
+    points themselves first: x, y, z in metres in the frame the encoder sees them in (the current
+    sensor frame after the sample's augmentation)."""
+    if kind == "constant":
+        return None
+    if kind not in ("intensity", "xyz_intensity"):
+        raise ValueError(f"unknown input_features {kind!r}")
+    if intensity is None:
+        raise ValueError(
+            f"the encoder's input_features={kind!r} needs the points' intensity, and the batch has "
+            "none (an item without 'intensity')"
+        )
+    if intensity.shape != (points.shape[0],):
+        raise ValueError(
+            f"intensity {tuple(intensity.shape)} does not match points {tuple(points.shape)}"
+        )
+    inten = intensity.to(points.device, torch.float32).unsqueeze(1)
+    if kind == "intensity":
+        return inten
+    return torch.cat([points.to(torch.float32), inten], dim=1)
+
+
 @dataclass
 class Voxels:
     """Unique sparse 4D sites of a batch.
 
     * ``indices``: (V, 5) int32 ``[b, x, y, z, t]``, non-negative, unique rows.
-    * ``features``: (V, 1) constant input feature 0.5 (dtype chosen by the caller).
+    * ``features``: (V, C) input features: the constant 0.5 (C = 1) or the mean of the voxel's
+      points' features (dtype chosen by the caller).
     * ``point_to_voxel``: (M,) int64, row of ``indices`` for each input point, so voxel features
       ``f`` (V, C) give per-point features ``f[point_to_voxel]`` (M, C).
     * ``spatial_shape``: [X, Y, Z, T], x, y, z rounded up to a multiple of ``2**levels``.
@@ -54,12 +82,14 @@ def voxelize(
     levels: int = 4,
     batch_size: int | None = None,
     dtype: torch.dtype | None = None,
+    features: Tensor | None = None,
 ) -> Voxels:
     """Quantise (M, 3) points with (M,) time and batch indices into unique 4D voxels.
 
     ``levels`` is the number of stride-2 down convs the sites will go through (spatial shape
-    rounding, see ``spconv_compat``). ``dtype`` of the constant features defaults to torch's default
-    float dtype. Raises ``ValueError`` on malformed input.
+    rounding, see ``spconv_compat``). ``dtype`` of the features defaults to torch's default
+    float dtype. ``features`` (M, C): per-point input features, averaged per voxel; None: the
+    constant 0.5. Raises ``ValueError`` on malformed input.
     """
     if points.ndim != 2 or points.shape[1] != 3:
         raise ValueError(f"voxelize: points must be (M, 3), got {tuple(points.shape)}")
@@ -107,8 +137,17 @@ def voxelize(
     cols.append(rest)
     indices = torch.stack(list(reversed(cols)), dim=1).to(torch.int32)
     feat_dtype = dtype or torch.get_default_dtype()
-    features = torch.full((indices.shape[0], 1), INPUT_FEATURE, dtype=feat_dtype, device=device)
-    return Voxels(indices, features, inverse, shape, nb, origin)
+    n_vox = indices.shape[0]
+    if features is None:
+        vox_feat = torch.full((n_vox, 1), INPUT_FEATURE, dtype=feat_dtype, device=device)
+    else:
+        if features.ndim != 2 or features.shape[0] != m:
+            raise ValueError(f"voxelize: features must be ({m}, C), got {tuple(features.shape)}")
+        f = features.to(device, torch.float64 if wide.dtype == torch.float64 else torch.float32)
+        total = f.new_zeros((n_vox, f.shape[1])).index_add_(0, inverse, f)
+        count = f.new_zeros(n_vox).index_add_(0, inverse, f.new_ones(m))
+        vox_feat = (total / count.unsqueeze(1)).to(feat_dtype)
+    return Voxels(indices, vox_feat, inverse, shape, nb, origin)
 
 
 def current_scan_mask(time_index: Tensor, current: int = 0) -> Tensor:

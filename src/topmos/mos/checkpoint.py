@@ -5,6 +5,9 @@
   written by :func:`topmos.training.export.export_encoder`;
 * :func:`encoder_weights` / :func:`init_encoder`: the encoder weights of any of those files (an
   export, a pre-training or a fine-tuning checkpoint) into a fine-tuning encoder, strictly;
+* :func:`init_input_features` / :func:`adopt_input_features`: the encoder input features an
+  ``--init`` file was trained with, and the fine-tuning config that uses them (a config that asks
+  for other ones is an error naming both);
 * :func:`load_finetuned`: the fine-tuned network, its :class:`FinetuneConfig` and its task (MOS
   or semantic segmentation, with the label space) from a ``topmos finetune`` checkpoint (what
   evaluation and prediction start from); :func:`load_mos_checkpoint` for MOS ones only.
@@ -23,6 +26,7 @@ import torch
 from torch import Tensor
 
 from topmos.config import EncoderConfig, FinetuneConfig
+from topmos.config.model import INPUT_CHANNELS
 from topmos.data.label_spaces import LabelSpace, label_space
 from topmos.models.encoder import EXPORT_FORMAT, EXPORT_VERSION, SparseUNet4D
 from topmos.models.mos_head import MOSNet
@@ -155,6 +159,39 @@ def encoder_weights(path: str | Path) -> tuple[dict[str, Tensor], dict[str, Any]
     )
 
 
+def _inputs_of(cfg: dict[str, Any] | None) -> str:
+    """The ``input_features`` a stored encoder config records (files without it: constant)."""
+    return str((cfg or {}).get("input_features", "constant"))
+
+
+def init_input_features(path: str | Path) -> str:
+    """The encoder input features (``model.input_features``) the weights in ``path`` were trained
+    with: an export, a pre-training or a fine-tuning checkpoint (a file recording none: the
+    constant input of every file written before the setting existed)."""
+    return _inputs_of(encoder_weights(path)[1])
+
+
+def adopt_input_features(config: FinetuneConfig, path: str | Path) -> FinetuneConfig:
+    """``config`` with the input features of the encoder in ``path``.
+
+    A config that sets ``model.input_features`` explicitly to other features is an
+    :class:`InitError` naming both; one that leaves it at its default takes the file's."""
+    theirs = init_input_features(path)
+    ours = config.model.input_features
+    if theirs == ours:
+        return config
+    if "input_features" in config.model.model_fields_set:
+        raise InitError(
+            f"{path}: the encoder was trained with model.input_features={theirs!r}, the "
+            f"fine-tuning config sets model.input_features={ours!r}; set it to {theirs!r} or "
+            "leave it unset (the file's is then used)"
+        )
+    model = config.model.model_copy(
+        update={"input_features": theirs, "in_channels": INPUT_CHANNELS[theirs]}
+    )
+    return config.model_copy(update={"model": model})
+
+
 def init_encoder(encoder: SparseUNet4D, path: str | Path) -> str:
     """Load only the encoder weights of ``path`` into ``encoder`` (strict); returns the source kind.
 
@@ -164,6 +201,13 @@ def init_encoder(encoder: SparseUNet4D, path: str | Path) -> str:
     """
     path = Path(path)
     state, src_cfg, kind = encoder_weights(path)
+    theirs, ours = _inputs_of(src_cfg), encoder.config.input_features
+    if theirs != ours:  # 1-channel inputs fit each other's weights: the shapes cannot tell
+        raise InitError(
+            f"{path} ({kind}): the encoder was trained with model.input_features={theirs!r}, the "
+            f"fine-tuning encoder takes model.input_features={ours!r}; fine-tune with "
+            f"--set model.input_features={theirs}"
+        )
     missing, unexpected, wrong = state_mismatch(encoder, state)
     if missing or unexpected or wrong:
         diffs: list[str] = []

@@ -112,6 +112,7 @@ class MOSDataset(KeyframeSamples, Dataset):
         out: dict[str, Any] = {
             "points": np.ascontiguousarray(points, dtype=np.float32),
             "time": np.asarray(sample.input_time, dtype=np.int64),
+            "intensity": sample.input_intensity,
             "n_current": int(sample.n_current),
             "targets": targets,
             "key": (sample.sequence, int(k)),

@@ -190,6 +190,7 @@ def run_network(
                         batch["time_index"].to(dev),
                         batch["batch_index"].to(dev),
                         batch["current_index"].to(dev),
+                        None if batch.get("intensity") is None else batch["intensity"].to(dev),
                     )
                 on_batch(batch, logits)
                 bar.advance(len(batch["keys"]))

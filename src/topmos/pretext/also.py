@@ -23,6 +23,12 @@ Deviations from the authors' ports (baselines.md section 1.6), all deliberate:
 * the neighbours are the nearest ones within the radius, not the first 32 in scan order;
 * neighbour positions are the augmented current points without the input jitter (<= 5 cm);
 * no voxel decimation and no 16k input subsampling: the encoder input is common to all methods.
+
+The encoder input: the paper ran ALSO, like every method, on the constant input feature 0.5.
+ALSO's own configs feed the intensity on nuScenes and xyz + intensity on SemanticKITTI and the
+other datasets; :data:`ALSO_OWN_INPUTS` / :func:`also_own_inputs` give that choice per dataset
+layout as a ``model.input_features`` setting (the "ALSO (own inputs)" variant; everything else
+unchanged).
 """
 
 from __future__ import annotations
@@ -46,6 +52,16 @@ from topmos.pretext.base import (
     current_offsets,
     zero_loss,
 )
+
+#: ALSO's own encoder input per dataset layout (its configs: nuScenes ``["intensities"]`` / 255;
+#: SemanticKITTI and the others ``["pos", "intensities"]``), as ``model.input_features``
+ALSO_OWN_INPUTS: dict[str, str] = {"nuscenes": "intensity", "kitti": "xyz_intensity"}
+
+
+def also_own_inputs(layout: str) -> str:
+    """``model.input_features`` of ALSO's own input choice for a dataset layout (``nuscenes``:
+    intensity; ``kitti`` and any other: xyz + intensity)."""
+    return ALSO_OWN_INPUTS.get(layout, "xyz_intensity")
 
 
 def intensity_targets(intensity: np.ndarray, divisor: float | None = None) -> np.ndarray:

@@ -112,7 +112,9 @@ def encoder_features(
     ``"points"``: (sum N_b, d) features of every sample's current points (``current_index``,
     sample 0's first); ``"voxels"``: the :class:`VoxelFeatures` of all sparse sites.
     """
-    vox = encoder.voxelize(inputs["points"], inputs["time_index"], inputs["batch_index"])
+    vox = encoder.voxelize(
+        inputs["points"], inputs["time_index"], inputs["batch_index"], inputs.get("intensity")
+    )
     feats = encoder.forward_voxels(vox)
     if output == "voxels":
         return VoxelFeatures.from_voxels(vox, feats, encoder.config.voxel_size)

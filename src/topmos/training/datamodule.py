@@ -122,6 +122,7 @@ class PretrainDataset(KeyframeSamples, Dataset):
         return {
             "points": points,
             "time": np.asarray(sample.input_time, dtype=np.int64),
+            "intensity": sample.input_intensity,
             "n_current": int(sample.n_current),
             "targets": targets,
             "key": (sample.sequence, int(k)),

@@ -6,7 +6,8 @@ Steps 2-4 of the protocol (step 1, the few-shot split, and step 5, the test, are
 
 2. The encoder is initialised from ``init`` (encoder weights only: an ``export-encoder`` file or a
    pre-training / fine-tuning checkpoint; any key mismatch is an error) or from scratch; the MOS
-   head always starts from scratch.
+   head always starts from scratch. The encoder's input features (``model.input_features``) are
+   the file's (:func:`~topmos.mos.checkpoint.adopt_input_features`).
 3. Training: binary cross-entropy on the subset's labelled points (semseg: cross-entropy over the
    label space's classes, :class:`~topmos.training.semseg_module.SemsegModule`), Adam with a step
    decay.
@@ -49,7 +50,7 @@ from topmos.data.scan import Sequence
 from topmos.evaluation.metrics import MOSReport
 from topmos.evaluation.semseg import SemsegReport
 from topmos.io import atomic_path, atomic_write, check_output_dir
-from topmos.mos.checkpoint import init_encoder
+from topmos.mos.checkpoint import adopt_input_features, init_encoder
 from topmos.mos.dataset import MOSCollate, MOSDataset, excluded_scans, sample_keyframes
 from topmos.mos.semseg_dataset import SemsegDataset
 from topmos.training.csvlog import AppendingCSVLogger
@@ -255,6 +256,8 @@ def fit_mos(
         split = FewShotSplit(names, [s.name for s in val_seqs], names, 1.0, config.fewshot.seed)
 
     config = resolve_task(config, [*train_seqs, *val_seqs])
+    if init is not None:  # the encoder sees the inputs it was pre-trained on
+        config = adopt_input_features(config, init)
     tcfg = config.train
     acc, precision = prepare_run(tcfg, accelerator, devices)
 

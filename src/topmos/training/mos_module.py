@@ -67,7 +67,11 @@ class MOSModule(NonFiniteSkipMixin, L.LightningModule):
     def forward(self, batch: dict[str, Any]) -> Tensor:
         """(sum N_b,) moving logits of the batch's current points (``current_index`` order)."""
         return self.net(
-            batch["points"], batch["time_index"], batch["batch_index"], batch["current_index"]
+            batch["points"],
+            batch["time_index"],
+            batch["batch_index"],
+            batch["current_index"],
+            batch.get("intensity"),
         )
 
     def bce(self, logits: Tensor, labels: Tensor) -> Tensor:

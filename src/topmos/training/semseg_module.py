@@ -89,7 +89,11 @@ class SemsegModule(L.LightningModule):
     def forward(self, batch: dict[str, Any]) -> Tensor:
         """(sum N_b, C) logits of the batch's current points (``current_index`` order)."""
         return self.net(
-            batch["points"], batch["time_index"], batch["batch_index"], batch["current_index"]
+            batch["points"],
+            batch["time_index"],
+            batch["batch_index"],
+            batch["current_index"],
+            batch.get("intensity"),
         )
 
     # -- training ------------------------------------------------------------------------------
