@@ -275,3 +275,29 @@ def test_paper_scale_transfer_takes_the_kitti_profile(tmp_path: Path) -> None:
     assert got["train"]["epochs"] == want["train"]["epochs"] == 300
     assert got["train"]["batch_size"] == want["train"]["batch_size"] == 2
     assert got["fewshot"]["unit"] == "scan" and got["data"]["window"]["stride"] == 5
+
+
+def test_own_input_rows_of_tables_1_and_2(tmp_path: Path) -> None:
+    """ALSO with its own inputs (the source is nuScenes-like: intensity) and a scratch row with
+    the same inputs, in Table 1 and Table 2 only; everything else of ALSO unchanged."""
+    plan, _ = build_plan(ReproduceOptions(expand(["all"]), SMOKE, tmp_path))
+    pre = {s.name: s.params["config"] for s in plan if s.kind == "pretrain"}
+    own, paper = pre["pretrain/nus/also_own"], pre["pretrain/nus/also"]
+    assert own["method"] == "also" and own["model"]["input_features"] == "intensity"
+    assert paper["model"]["input_features"] == "constant"
+    del own["model"]["input_features"], paper["model"]["input_features"]
+    assert own == paper
+    ft = {s.name: s for s in plan if s.kind == "finetune"}
+    for target in ("nus", "kitti"):
+        cell = f"finetune/{target}/mos/{{}}/f50/s0"
+        rows = {i: ft[cell.format(i)] for i in ("scratch", "also", "scratch_own", "also_own")}
+        inputs = {i: r.params["config"]["model"]["input_features"] for i, r in rows.items()}
+        assert inputs == {
+            "scratch": "constant",
+            "also": "constant",
+            "scratch_own": "intensity",
+            "also_own": "intensity",
+        }
+        assert "init" not in rows["scratch_own"].deps
+        assert rows["also_own"].deps["init"] == "export/nus/also_own"
+    assert not any("/semseg/also_own/" in n or "/probe/scratch_own/" in n for n in ft)

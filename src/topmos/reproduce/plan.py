@@ -36,7 +36,16 @@ from pydantic import ValidationError
 from topmos.config import FinetuneConfig, PretrainConfig, build
 from topmos.data.simulator import WorldConfig
 from topmos.reproduce.dag import Plan, Stage
-from topmos.reproduce.scales import INITS, LABELS, METHODS, DataScale, FinetuneScale, Scale
+from topmos.reproduce.scales import (
+    EXTRA_INITS,
+    INITS,
+    LABELS,
+    METHODS,
+    OWN_INPUTS,
+    DataScale,
+    FinetuneScale,
+    Scale,
+)
 from topmos.reproduce.stages import StepSchedule, strip_volatile
 
 EXPERIMENTS = ("table1", "table2", "table3", "table4", "iou", "cdf", "qualitative", "probe")
@@ -169,6 +178,7 @@ class Planner:
 
     def pretrain_config(self, method: str, variant: str) -> PretrainConfig:
         s = self.s
+        method = OWN_INPUTS.get(method) or method  # an own-inputs variant: its method
         ov: list[tuple[str, Any]] = [("method", method), ("train.seed", 0)]
         if s.pretrain_steps is not None:
             ov += [("train.max_steps", s.pretrain_steps), ("train.epochs", 10_000)]
@@ -177,6 +187,8 @@ class Planner:
         ov.append(("data.max_samples", s.pretrain_max_samples))
         if variant == "top_overlap":
             ov.append(("pretext.use_recon", False))
+        if variant in OWN_INPUTS:
+            ov.append(("model.input_features", self.own_inputs()))
         ov += self.o.overrides.get("pretrain", [])
         ov += self.o.overrides.get(f"pretrain.{method}", [])
         return build("pretrain", s.pretrain_profile, overrides=ov)
@@ -217,7 +229,7 @@ class Planner:
         name = f"export/nus/{variant}"
         if name in self.plan:
             return name
-        method = "top" if variant.startswith("top") else variant
+        method = "top" if variant.startswith("top") else OWN_INPUTS.get(variant) or variant
         cfg = self.pretrain_config(method, variant)
         deps = {"data": self.data("nus")}
         if method == "top":
@@ -253,6 +265,13 @@ class Planner:
 
     # --- fine-tuning -------------------------------------------------------------------------
 
+    def own_inputs(self) -> str:
+        """``model.input_features`` of the :data:`OWN_INPUTS` rows: ALSO's own input for the
+        pre-training (source) layout, kept when fine-tuning on the transfer target."""
+        from topmos.pretext.also import also_own_inputs
+
+        return also_own_inputs(self.s.source.format if self.s.source is not None else "nuscenes")
+
     def _fscale(self, target: str, task: str) -> FinetuneScale:
         if task == "probe":
             return self.s.probe
@@ -261,7 +280,7 @@ class Planner:
         return self.s.transfer if target == "kitti" else self.s.mos
 
     def finetune_config(
-        self, target: str, task: str, fraction: float, seed: int
+        self, target: str, task: str, fraction: float, seed: int, init: str = "scratch"
     ) -> tuple[FinetuneConfig, FinetuneScale]:
         fs = self._fscale(target, task)
         ov: list[tuple[str, Any]] = [
@@ -283,6 +302,8 @@ class Planner:
         ov += list(fs.overrides)
         if task == "probe":
             ov.append(("head.hidden", []))  # a linear head
+        if init in OWN_INPUTS:  # the exported encoder's inputs (the stage's config is explicit)
+            ov.append(("model.input_features", self.own_inputs()))
         ov += self.o.overrides.get("finetune", [])
         return build("finetune", fs.profile, overrides=ov), fs
 
@@ -292,9 +313,9 @@ class Planner:
         name = f"evaluate/{tail}"
         if name in self.plan:
             return name
-        cfg, fs = self.finetune_config(target, task, fraction, seed)
+        cfg, fs = self.finetune_config(target, task, fraction, seed, init)
         deps = {"data": self.data(target)}
-        if init != "scratch":
+        if init != "scratch" and not (init in OWN_INPUTS and OWN_INPUTS[init] is None):
             deps["init"] = self.export(init)
         scans = self._labelled_scans(target, cfg)
         steps = fs.schedule.steps(scans, cfg.train.batch_size)
@@ -390,12 +411,12 @@ class Planner:
             fractions = fr["table1"] if experiment == "table1" else fr["iou"]
             for f in fractions:
                 for seed in s.seeds:
-                    for init in INITS:
+                    for init in (*INITS, *EXTRA_INITS.get(experiment, ())):
                         self.cell(experiment, "nus", "mos", init, f, seed)
         elif experiment == "table2":
             for f in fr["table2"]:
                 for seed in s.seeds_secondary:
-                    for init in INITS:
+                    for init in (*INITS, *EXTRA_INITS["table2"]):
                         self.cell(experiment, "kitti", "mos", init, f, seed)
         elif experiment == "table3":
             for f in fr["table3"]:

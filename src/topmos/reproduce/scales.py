@@ -30,6 +30,15 @@ from topmos.reproduce.stages import StepSchedule
 #: the pre-training methods of the paper, and the fine-tuning initialisations (scratch first)
 METHODS = ("top", "also", "occ4d", "uno")
 INITS = ("scratch", *METHODS)
+#: initialisations whose encoder takes ALSO's own inputs for the source layout
+#: (``topmos.pretext.also.also_own_inputs``) instead of the constant: init -> its pre-training
+#: method (None: from scratch, the same inputs, the fair reference of the ALSO row)
+OWN_INPUTS: dict[str, str | None] = {"scratch_own": None, "also_own": "also"}
+#: the extra rows of these experiments (after INITS)
+EXTRA_INITS: dict[str, tuple[str, ...]] = {
+    "table1": ("scratch_own", "also_own"),
+    "table2": ("scratch_own", "also_own"),
+}
 #: display names, as the paper's tables
 LABELS = {
     "scratch": "No",
@@ -38,6 +47,8 @@ LABELS = {
     "occ4d": "4DOcc",
     "uno": "UnO",
     "top_overlap": "TOP (L_overlap only)",
+    "scratch_own": "No (ALSO's inputs)",
+    "also_own": "ALSO (own inputs)",
 }
 
 
