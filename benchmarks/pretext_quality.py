@@ -545,7 +545,19 @@ def main() -> None:
     p.add_argument("--coverage-keyframes", type=int, default=14, help="(6 input + 6 future)")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every method")
     p.add_argument("--json", help="write all rows here")
+    p.add_argument(
+        "--summarise",
+        nargs="+",
+        metavar="JSON",
+        help="print the table of rows written with --json (several files: their rows together) "
+        "and exit",
+    )
     args = p.parse_args()
+    if args.summarise:
+        rows = [r for f in args.summarise for r in json.loads(Path(f).read_text())["quality"]]
+        rows.sort(key=lambda r: (r["method"], r.get("step") or 0, r["seed"]))
+        print("\n".join(summarise(rows)))
+        return
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     args.seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     args.eval_at = {int(s) for s in args.eval_at.split(",") if s.strip()}

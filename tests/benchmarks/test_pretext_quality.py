@@ -134,3 +134,36 @@ def test_the_script_runs_every_method(tmp_path):
     for c in res["coverage"]:
         assert c["after_radius"] > c["before_radius"] and 0 <= c["after"] <= c["before"] <= 1
     assert "beats" in proc.stdout and "coverage" in proc.stdout
+
+
+def test_also_own_is_also_with_the_layouts_own_inputs():
+    import argparse
+
+    args = argparse.Namespace(
+        n_input=3, n_adjacent=3, extent=40.0, engine="torch", batch=2, set=[], preset=""
+    )
+    for preset, inputs in (("nuscenes-small", "intensity"), ("kitti-64-small", "xyz_intensity")):
+        args.preset = preset
+        own, also = pq.method_overrides(args, "also_own"), pq.method_overrides(args, "also")
+        assert "method=also" in own and f"model.input_features={inputs}" in own
+        assert [s for s in own if not s.startswith("model.input_features")] == also
+
+
+def test_summarise_counts_the_seeds_that_beat_the_bar_per_step(tmp_path, capsys):
+    def row(seed, step, acc):
+        return {"method": "also", "seed": seed, "step": step, "score": {"accuracy": acc},
+                "trivial": {"accuracy": 0.6}, "s_per_step": 1.0}  # fmt: skip
+
+    rows = [row(0, 200, 0.7), row(1, 200, 0.5), row(0, 250, 0.8), row(1, 250, 0.9)]
+    (tmp_path / "a.json").write_text(json.dumps({"quality": rows[:2]}))
+    (tmp_path / "b.json").write_text(json.dumps({"quality": rows[2:]}))
+    proc = subprocess.run(
+        [sys.executable, str(SCRIPT), "--summarise", str(tmp_path / "a.json"), str(tmp_path / "b.json")],
+        capture_output=True, text=True,
+    )  # fmt: skip
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    lines = [ln.split() for ln in proc.stdout.splitlines()[1:]]
+    assert [(ln[1], ln[3], ln[7]) for ln in lines] == [
+        ("200", "0.6000", "1/2"),
+        ("250", "0.8500", "2/2"),
+    ]
