@@ -178,6 +178,14 @@ def run_network(
         num_workers=num_workers,
         pin_memory=dev.type == "cuda",
     )
+    feeds = getattr(getattr(getattr(net, "encoder", None), "config", None), "input_features", None)
+
+    def extra(batch: dict[str, Any]) -> dict[str, Any]:
+        """The intensity, for an encoder whose inputs read it (other nets take four tensors)."""
+        if feeds in (None, "constant") or batch.get("intensity") is None:
+            return {}
+        return {"intensity": batch["intensity"].to(dev)}
+
     was_training = net.training
     net.eval()
     net.to(dev)
@@ -190,7 +198,7 @@ def run_network(
                         batch["time_index"].to(dev),
                         batch["batch_index"].to(dev),
                         batch["current_index"].to(dev),
-                        None if batch.get("intensity") is None else batch["intensity"].to(dev),
+                        **extra(batch),
                     )
                 on_batch(batch, logits)
                 bar.advance(len(batch["keys"]))
