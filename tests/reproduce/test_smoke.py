@@ -19,6 +19,7 @@ import pytest
 import torch
 
 from topmos.reproduce.dag import DONE
+from topmos.reproduce.scales import EXTRA_INITS, INITS
 from topmos.reproduce.stats import ScanRecords
 
 pytestmark = pytest.mark.slow
@@ -154,12 +155,12 @@ def test_report_files_and_figures(smoke: dict[str, Any]) -> None:
         results["statistics"]
     )
     assert results["machine"]["cores"] and results["versions"]["torch"]
-    # every per-seed number is in the CSV: 2 seeds x 2 fractions x 5 inits in table 1
+    # every per-seed number is in the CSV: 2 seeds x 2 fractions x every init of table 1
     import csv
 
     rows = list(csv.DictReader(open(out / "results.csv")))
     t1 = {(r["init"], r["fraction"], r["seed"]) for r in rows if r["experiment"] == "table1"}
-    assert len(t1) == 5 * 2 * 2
+    assert len(t1) == (len(INITS) + len(EXTRA_INITS["table1"])) * 2 * 2  # inits x fractions x seeds
     stats = results["statistics"]["table1"]["0.05"]["top"]
     assert stats["vs_scratch"]["iou_wo/iou_wo"]["n"] == 2
     assert len(stats["recall_obj/recall_obj"]["values"]) == 2
