@@ -360,7 +360,7 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
 
 
 def _encoder_features(encoder: Any, inputs: dict[str, Any], task: Any) -> Any:
-    """The task's encoder output; on a version before issue 19 (no ``encoder_features``, every
+    """The task's encoder output; on an older topmos (no ``encoder_features``, every
     task reads the current points) the same pass written out, so that the check runs on both."""
     try:
         from topmos.pretext.base import encoder_features
@@ -585,7 +585,7 @@ def main() -> None:
         )
         try:
             cov = [] if args.no_coverage else coverage(args)
-        except ImportError as e:  # a version before issue 19 has no coverage helpers
+        except ImportError as e:  # an older topmos has no coverage helpers
             print(f"coverage skipped: {e}", flush=True)
             cov = []
         rows = [] if args.coverage_only else run_quality(args, data)
