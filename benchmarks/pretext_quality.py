@@ -29,8 +29,14 @@ within the neck's receptive field (:func:`topmos.models.bev.uncovered_share`, ra
 :meth:`BEVNeck.receptive_radius`), before (current scan only, the plain 5-layer stack) and after
 (all input time slices, the context stage), at the ``cpu-small`` and the ``paper`` grids.
 
+``--methods also_own``: ALSO with its own encoder inputs for the preset's layout (nuScenes:
+intensity; KITTI: xyz + intensity). ``--eval-at 200 --steps 250``: also evaluate the snapshot after
+step 200 of the same run (the 250-step schedule's learning rate is not yet 0 there).
+
     python benchmarks/pretext_quality.py                        # 4 methods x 3 seeds, CPU
     python benchmarks/pretext_quality.py --methods uno --seeds 0 --steps 20
+    python benchmarks/pretext_quality.py --methods also,also_own --steps 250 --eval-at 200
+    python benchmarks/pretext_quality.py --summarise a.json b.json   # the table of --json files
     python benchmarks/pretext_quality.py --coverage-only
 """
 
