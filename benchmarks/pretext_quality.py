@@ -69,6 +69,12 @@ def binary_scores(pred: np.ndarray, label: np.ndarray) -> dict[str, float]:
     }
 
 
+def confusion(pred: np.ndarray, label: np.ndarray, n: int) -> list[list[int]]:
+    """(n, n) counts, row = true class, column = predicted class (what a model predicts)."""
+    pred, label = np.asarray(pred, np.int64), np.asarray(label, np.int64)
+    return np.bincount(label * n + pred, minlength=n * n).reshape(n, n).tolist()
+
+
 def class_prior(train_labels: np.ndarray, eval_labels: np.ndarray, occupied: int = 1) -> dict:
     """The constant predictors' scores on ``eval_labels`` (integer classes).
 
@@ -361,8 +367,8 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
             "accuracy": float(np.mean(pred == lab)),
             **{"iou_occupied": binary_scores(pred == OCCUPIED, lab == OCCUPIED)["iou_occupied"]},
         }
-        return scores, lab, OCCUPIED
-    return binary_scores(pred, lab == 1), lab, 1
+        return scores, lab, OCCUPIED, confusion(pred, lab, 3)
+    return binary_scores(pred, lab == 1), lab, 1, confusion(pred.astype(np.int64), lab == 1, 2)
 
 
 def _encoder_features(encoder: Any, inputs: dict[str, Any], task: Any) -> Any:
@@ -387,9 +393,10 @@ def _record(
         if VARIANTS.get(method, method) == "occ4d":
             score, bar, n = res
         else:
-            score, lab, occupied = res
+            score, lab, occupied, conf = res
             prior = class_prior(train_labels, lab, occupied)
             bar, n = {k: prior[k] for k in score}, len(lab)
+        extra = {} if VARIANTS.get(method, method) == "occ4d" else {"confusion": conf}
         row = {
             "method": method,
             "seed": seed,
@@ -401,6 +408,7 @@ def _record(
             "n": n,
             "s_per_step": sec,
             "seconds": time.perf_counter() - t0,
+            **extra,
         }
         rows.append(row)
         print(json.dumps(row), flush=True)

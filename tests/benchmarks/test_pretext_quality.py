@@ -167,3 +167,8 @@ def test_summarise_counts_the_seeds_that_beat_the_bar_per_step(tmp_path, capsys)
         ("200", "0.6000", "1/2"),
         ("250", "0.8500", "2/2"),
     ]
+
+
+def test_confusion_counts_true_rows_and_predicted_columns():
+    got = pq.confusion(np.array([0, 2, 2, 1, 0]), np.array([0, 2, 1, 1, 2]), 3)
+    assert got == [[1, 0, 0], [0, 1, 1], [1, 0, 1]]
