@@ -29,8 +29,14 @@ within the neck's receptive field (:func:`topmos.models.bev.uncovered_share`, ra
 :meth:`BEVNeck.receptive_radius`), before (current scan only, the plain 5-layer stack) and after
 (all input time slices, the context stage), at the ``cpu-small`` and the ``paper`` grids.
 
+``--methods also_own``: ALSO with its own encoder inputs for the preset's layout (nuScenes:
+intensity; KITTI: xyz + intensity). ``--eval-at 200 --steps 250``: also evaluate the snapshot after
+step 200 of the same run (the 250-step schedule's learning rate is not yet 0 there).
+
     python benchmarks/pretext_quality.py                        # 4 methods x 3 seeds, CPU
     python benchmarks/pretext_quality.py --methods uno --seeds 0 --steps 20
+    python benchmarks/pretext_quality.py --methods also,also_own --steps 250 --eval-at 200
+    python benchmarks/pretext_quality.py --summarise a.json b.json   # the table of --json files
     python benchmarks/pretext_quality.py --coverage-only
 """
 
@@ -47,6 +53,9 @@ from typing import Any
 import numpy as np
 
 METHODS = ("top", "also", "occ4d", "uno")
+#: variants: name -> (pre-training method, what differs); ``also_own``: ALSO with its own encoder
+#: input for the preset's layout (nuScenes: intensity; KITTI: xyz + intensity)
+VARIANTS = {"also_own": "also"}
 
 
 # -- trivial predictors (numpy; no model, no topmos torch code) --------------------------------
@@ -58,6 +67,12 @@ def binary_scores(pred: np.ndarray, label: np.ndarray) -> dict[str, float]:
         "accuracy": float(np.mean(pred == label)) if len(label) else float("nan"),
         "iou_occupied": float(np.sum(pred & label) / union) if union else 0.0,
     }
+
+
+def confusion(pred: np.ndarray, label: np.ndarray, n: int) -> list[list[int]]:
+    """(n, n) counts, row = true class, column = predicted class (what a model predicts)."""
+    pred, label = np.asarray(pred, np.int64), np.asarray(label, np.int64)
+    return np.bincount(label * n + pred, minlength=n * n).reshape(n, n).tolist()
 
 
 def class_prior(train_labels: np.ndarray, eval_labels: np.ndarray, occupied: int = 1) -> dict:
@@ -137,10 +152,21 @@ def last_observed_depth(
 
 
 # -- the runs ----------------------------------------------------------------------------------
+def layout_of(preset: str) -> str:
+    """The dataset layout a simulator preset writes (``nuscenes*``: nuScenes, else KITTI)."""
+    return "nuscenes" if preset.startswith("nuscenes") else "kitti"
+
+
 def method_overrides(args: argparse.Namespace, method: str) -> list[str]:
     """Every method gets the same data, window, encoder and batch; the dense ones their future
-    horizon = the window's."""
-    sets = [
+    horizon = the window's; a variant its method and its difference."""
+    variant, method = method, VARIANTS.get(method, method)
+    sets = [f"method={method}"]
+    if variant == "also_own":
+        from topmos.pretext.also import also_own_inputs
+
+        sets.append(f"model.input_features={also_own_inputs(layout_of(args.preset))}")
+    sets += [
         f"data.window.n_input={args.n_input}",
         f"data.window.n_past={args.n_adjacent}",
         f"data.window.n_future={args.n_adjacent}",
@@ -183,8 +209,16 @@ def labels_of(method: str, targets: dict[str, Any]) -> np.ndarray:
     return np.asarray(targets[key]).astype(np.int64)
 
 
-def train(args: argparse.Namespace, method: str, seed: int, data: dict[str, Any]):
-    """Pre-train one method from scratch; returns (module, training labels, seconds per step)."""
+def train(
+    args: argparse.Namespace,
+    method: str,
+    seed: int,
+    data: dict[str, Any],
+    on_step: Any = None,
+):
+    """Pre-train one method from scratch; returns (module, training labels, seconds per step,
+    config). ``on_step(step, module, labels so far, cfg)`` is called after each step of
+    ``args.eval_at`` (snapshots of the same run; the module is put back in training mode)."""
     import torch
     from torch.utils.data import DataLoader
 
@@ -193,9 +227,8 @@ def train(args: argparse.Namespace, method: str, seed: int, data: dict[str, Any]
     from topmos.training.module import PretrainModule
     from topmos.training.schedule import warmup_cosine
 
-    cfg = build(
-        "pretrain", "cpu-small", overrides=[*method_overrides(args, method), f"method={method}"]
-    )
+    cfg = build("pretrain", "cpu-small", overrides=method_overrides(args, method))
+    method = VARIANTS.get(method, method)
     torch.manual_seed(seed)
     module = PretrainModule(cfg)
     task = module.task
@@ -235,6 +268,11 @@ def train(args: argparse.Namespace, method: str, seed: int, data: dict[str, Any]
             if method != "occ4d":
                 seen.append(labels_of(method, batch["targets"]))
             step += 1
+            if on_step is not None and step in args.eval_at and step < args.steps:
+                pause = time.perf_counter()
+                on_step(step, module, np.concatenate(seen) if seen else np.zeros(0), cfg)
+                module.train()
+                t0 += time.perf_counter() - pause  # evaluation is not training time
             if step >= args.steps:
                 break
         epoch += 1
@@ -260,6 +298,7 @@ def eval_samples(cfg: Any, data: dict[str, Any], per_street: int) -> list[Any]:
 
 def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: argparse.Namespace):
     """The method's score and its trivial predictor's on the held-out keyframes."""
+    method = VARIANTS.get(method, method)
     import torch
 
     from topmos.geometry.augment import Augmentation
@@ -278,6 +317,7 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
         item = {
             "points": sample.input_points.astype(np.float32),
             "time": sample.input_time.astype(np.int64),
+            "intensity": getattr(sample, "input_intensity", None),
             "n_current": sample.n_current,
             "key": (sample.sequence, sample.index),
         }
@@ -327,12 +367,12 @@ def evaluate(method: str, module: Any, cfg: Any, data: dict[str, Any], args: arg
             "accuracy": float(np.mean(pred == lab)),
             **{"iou_occupied": binary_scores(pred == OCCUPIED, lab == OCCUPIED)["iou_occupied"]},
         }
-        return scores, lab, OCCUPIED
-    return binary_scores(pred, lab == 1), lab, 1
+        return scores, lab, OCCUPIED, confusion(pred, lab, 3)
+    return binary_scores(pred, lab == 1), lab, 1, confusion(pred.astype(np.int64), lab == 1, 2)
 
 
 def _encoder_features(encoder: Any, inputs: dict[str, Any], task: Any) -> Any:
-    """The task's encoder output; on a version before issue 19 (no ``encoder_features``, every
+    """The task's encoder output; on an older topmos (no ``encoder_features``, every
     task reads the current points) the same pass written out, so that the check runs on both."""
     try:
         from topmos.pretext.base import encoder_features
@@ -343,30 +383,46 @@ def _encoder_features(encoder: Any, inputs: dict[str, Any], task: Any) -> Any:
     return encoder_features(encoder, inputs, getattr(task, "encoder_output", "points"))
 
 
+def _record(
+    rows: list, args: argparse.Namespace, data: dict[str, Any], method: str, seed: int, t0: float
+) -> Any:
+    """A callback that evaluates ``method`` at a step and appends (and prints) its row."""
+
+    def record(step: int, module: Any, train_labels: Any, cfg: Any, sec: Any = None) -> None:
+        res = evaluate(method, module, cfg, data, args)
+        if VARIANTS.get(method, method) == "occ4d":
+            score, bar, n = res
+        else:
+            score, lab, occupied, conf = res
+            prior = class_prior(train_labels, lab, occupied)
+            bar, n = {k: prior[k] for k in score}, len(lab)
+        extra = {} if VARIANTS.get(method, method) == "occ4d" else {"confusion": conf}
+        row = {
+            "method": method,
+            "seed": seed,
+            "input_features": cfg.model.input_features,
+            "step": step,
+            "schedule_steps": args.steps,
+            "score": score,
+            "trivial": bar,
+            "n": n,
+            "s_per_step": sec,
+            "seconds": time.perf_counter() - t0,
+            **extra,
+        }
+        rows.append(row)
+        print(json.dumps(row), flush=True)
+
+    return record
+
+
 def run_quality(args: argparse.Namespace, data: dict[str, Any]) -> list[dict[str, Any]]:
-    rows = []
+    rows: list[dict[str, Any]] = []
     for method in args.methods:
         for seed in args.seeds:
-            t0 = time.perf_counter()
-            module, train_labels, sec, cfg = train(args, method, seed, data)
-            res = evaluate(method, module, cfg, data, args)
-            if method == "occ4d":
-                score, bar, n = res
-            else:
-                score, lab, occupied = res
-                prior = class_prior(train_labels, lab, occupied)
-                bar, n = {k: prior[k] for k in score}, len(lab)
-            row = {
-                "method": method,
-                "seed": seed,
-                "score": score,
-                "trivial": bar,
-                "n": n,
-                "s_per_step": sec,
-                "seconds": time.perf_counter() - t0,
-            }
-            rows.append(row)
-            print(json.dumps(row), flush=True)
+            record = _record(rows, args, data, method, seed, time.perf_counter())
+            module, train_labels, sec, cfg = train(args, method, seed, data, record)
+            record(args.steps, module, train_labels, cfg, sec)
     return rows
 
 
@@ -448,11 +504,12 @@ def coverage(args: argparse.Namespace) -> list[dict[str, Any]]:
 
 def summarise(rows: list[dict[str, Any]]) -> list[str]:
     lines = [
-        f"{'method':<6} {'metric':<13} {'model (mean +- sd over seeds)':>30} {'trivial':>9} "
-        f"{'beats':>6} {'s/step':>7}"
+        f"{'method':<8} {'step':>5} {'metric':<13} {'model (mean +- sd over seeds)':>30} "
+        f"{'trivial':>9} {'beats':>6} {'s/step':>7}"
     ]
-    for method in dict.fromkeys(r["method"] for r in rows):
-        rs = [r for r in rows if r["method"] == method]
+    for method, step in dict.fromkeys((r["method"], r.get("step")) for r in rows):
+        rs = [r for r in rows if r["method"] == method and r.get("step") == step]
+        timed = [r["s_per_step"] for r in rows if r["method"] == method and r["s_per_step"]]
         for metric in rs[0]["score"]:
             v = [r["score"][metric] for r in rs]
             bar = [float(r["trivial"][metric]) for r in rs]
@@ -460,18 +517,29 @@ def summarise(rows: list[dict[str, Any]]) -> list[str]:
             wins = sum((a < b) if lower else (a > b) for a, b in zip(v, bar, strict=True))
             sd = statistics.stdev(v) if len(v) > 1 else 0.0
             lines.append(
-                f"{method:<6} {metric:<13} {statistics.mean(v):>21.4f} +- {sd:.4f} "
+                f"{method:<8} {step if step is not None else '':>5} {metric:<13} "
+                f"{statistics.mean(v):>21.4f} +- {sd:.4f} "
                 f"{statistics.mean(bar):>9.4f} {wins:>3}/{len(v):<2} "
-                f"{statistics.mean(r['s_per_step'] for r in rs):>7.2f}"
+                f"{statistics.mean(timed) if timed else float('nan'):>7.2f}"
             )
     return lines
 
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    p.add_argument("--methods", default=",".join(METHODS))
+    p.add_argument(
+        "--methods",
+        default=",".join(METHODS),
+        help=f"of {', '.join((*METHODS, *VARIANTS))} (also_own: ALSO with its own inputs)",
+    )
     p.add_argument("--seeds", default="0,1,2")
-    p.add_argument("--steps", type=int, default=200)
+    p.add_argument("--steps", type=int, default=200, help="optimiser steps (the schedule's length)")
+    p.add_argument(
+        "--eval-at",
+        default="",
+        help="also evaluate after these steps of the same run (e.g. 200 with --steps 250: a "
+        "snapshot of the longer schedule, its learning rate not yet decayed)",
+    )
     p.add_argument("--batch", type=int, default=2)
     p.add_argument("--preset", default="nuscenes-small")
     p.add_argument("--keyframes", type=int, default=14, help="keyframes per street")
@@ -491,12 +559,29 @@ def main() -> None:
     p.add_argument("--coverage-keyframes", type=int, default=14, help="(6 input + 6 future)")
     p.add_argument("--set", action="append", default=[], help="extra KEY=VALUE for every method")
     p.add_argument("--json", help="write all rows here")
+    p.add_argument(
+        "--summarise",
+        nargs="+",
+        metavar="JSON",
+        help="print the table of rows written with --json (several files: their rows together) "
+        "and exit",
+    )
     args = p.parse_args()
+    if args.summarise:
+        rows = [r for f in args.summarise for r in json.loads(Path(f).read_text())["quality"]]
+        rows.sort(key=lambda r: (r["method"], r.get("step") or 0, r["seed"]))
+        print("\n".join(summarise(rows)))
+        return
     args.methods = [m.strip() for m in args.methods.split(",") if m.strip()]
     args.seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    unknown = set(args.methods) - set(METHODS)
+    args.eval_at = {int(s) for s in args.eval_at.split(",") if s.strip()}
+    if any(not 0 < s < args.steps for s in args.eval_at):
+        p.error(f"--eval-at {sorted(args.eval_at)}: each step must lie in 1..{args.steps - 1}")
+    unknown = set(args.methods) - set(METHODS) - set(VARIANTS)
     if unknown:
-        p.error(f"unknown methods {sorted(unknown)}; choose from {', '.join(METHODS)}")
+        p.error(
+            f"unknown methods {sorted(unknown)}; choose from {', '.join((*METHODS, *VARIANTS))}"
+        )
 
     import torch
 
@@ -514,7 +599,7 @@ def main() -> None:
         )
         try:
             cov = [] if args.no_coverage else coverage(args)
-        except ImportError as e:  # a version before issue 19 has no coverage helpers
+        except ImportError as e:  # an older topmos has no coverage helpers
             print(f"coverage skipped: {e}", flush=True)
             cov = []
         rows = [] if args.coverage_only else run_quality(args, data)

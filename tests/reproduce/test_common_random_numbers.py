@@ -15,7 +15,7 @@ from tests.helpers.mos_scene import make_sequence, small_config
 from topmos.models.encoder import EXPORT_FORMAT, EXPORT_VERSION, SparseUNet4D
 from topmos.mos.torchfile import save
 from topmos.reproduce.plan import ReproduceOptions, build_plan, expand
-from topmos.reproduce.scales import SMOKE
+from topmos.reproduce.scales import EXTRA_INITS, SMOKE
 
 
 def test_the_configs_of_one_cell_and_seed_differ_only_in_the_init(tmp_path: Path) -> None:
@@ -23,12 +23,16 @@ def test_the_configs_of_one_cell_and_seed_differ_only_in_the_init(tmp_path: Path
     for seed in SMOKE.seeds:
         stages = [plan.stages[c["finetune"]] for c in planner.cells["table1"] if c["seed"] == seed]
         stages = [s for s in stages if s.name.endswith(f"/f5/s{seed}")]
+        own = [s for s in stages if s.name.split("/")[3] in EXTRA_INITS["table1"]]
+        stages = [s for s in stages if s not in own]
         assert len(stages) == len(SMOKE.inits)
         assert all(s.params == stages[0].params for s in stages)  # subset, seeds, schedule
         assert {s.deps.get("init") for s in stages} == {
             None,
             *(f"export/nus/{m}" for m in SMOKE.inits if m != "scratch"),
         }
+        # the own-inputs rows pair with each other: the same config, other encoder inputs
+        assert len(own) == 2 and own[0].params == own[1].params != stages[0].params
 
 
 def _digest(*tensors: torch.Tensor) -> str:

@@ -275,7 +275,9 @@ def test_pretraining_seeds_follow_the_cell_seed(tmp_path: Path) -> None:
     plan, planner = build_plan(ReproduceOptions(expand(["table1"]), scale, tmp_path))
     pre = sorted(s.name for s in plan if s.kind == "pretrain")
     assert pre == sorted(
-        f"pretrain/nus/{m}{t}" for m in ("top", "also", "occ4d", "uno") for t in ("", "/p1", "/p2")
+        f"pretrain/nus/{m}{t}"
+        for m in ("top", "also", "occ4d", "uno", "also_own")
+        for t in ("", "/p1", "/p2")
     )
     seed_of = {s.name: s.params["config"]["train"]["seed"] for s in plan if s.kind == "pretrain"}
     assert seed_of["pretrain/nus/top"] == 0 and seed_of["pretrain/nus/top/p2"] == 2

@@ -464,10 +464,11 @@ class Planner:
     def add(self, experiment: str) -> None:
         s = self.s
         fr = s.fractions
+        extra = dict(s.extra_inits)
         grid = {
-            "table1": ("nus", "mos", self.inits(s.inits), False),
+            "table1": ("nus", "mos", self.inits(s.inits + extra.get("table1", ())), False),
             "iou": ("nus", "mos", self.inits(s.inits), False),
-            "table2": ("kitti", "mos", self.inits(s.inits), True),
+            "table2": ("kitti", "mos", self.inits(s.inits + extra.get("table2", ())), True),
             "table3": ("nus", "semseg", self.inits(s.inits), True),
             "table4": ("nus", "mos", self.inits(s.ablation_inits), False),
             "probe": ("nus", "probe", self.inits(s.inits), True),

@@ -25,6 +25,7 @@ from pathlib import Path
 from typing import Any
 
 from topmos.data.sensors import get_sensor
+from topmos.pretext.also import also_own_inputs
 from topmos.reproduce.stages import StepSchedule
 
 #: the pre-training methods of the paper, and the fine-tuning initialisations (scratch first)
@@ -45,6 +46,9 @@ class InitSpec:
     finetune: tuple[tuple[str, Any], ...] = ()
 
 
+#: ``model.input_features`` of ALSO's own inputs on the source layout
+_ALSO_OWN = also_own_inputs("nuscenes")
+
 #: every initialisation a plan may name (rows of Tables 1-4 and the probe); a new variant is a
 #: new entry here, a label below and its name in a scale's ``inits``
 INIT_SPECS: dict[str, InitSpec] = {
@@ -54,6 +58,20 @@ INIT_SPECS: dict[str, InitSpec] = {
     "occ4d": InitSpec("occ4d"),
     "uno": InitSpec("uno"),
     "top_overlap": InitSpec("top", pretrain=(("pretext.use_recon", False),)),
+    # ALSO pre-trained on its own inputs for the source's (nuScenes) layout, and the scratch
+    # row with the same inputs that it pairs with: an encoder with other inputs can differ from
+    # scratch on its own; fine-tuning keeps the pre-training's inputs, on the target too
+    "scratch_own": InitSpec(None, finetune=(("model.input_features", _ALSO_OWN),)),
+    "also_own": InitSpec(
+        "also",
+        pretrain=(("model.input_features", _ALSO_OWN),),
+        finetune=(("model.input_features", _ALSO_OWN),),
+    ),
+}
+#: the extra rows of these experiments, after a scale's ``inits``
+EXTRA_INITS: dict[str, tuple[str, ...]] = {
+    "table1": ("scratch_own", "also_own"),
+    "table2": ("scratch_own", "also_own"),
 }
 #: display names, as the paper's tables
 LABELS = {
@@ -63,6 +81,8 @@ LABELS = {
     "occ4d": "4DOcc",
     "uno": "UnO",
     "top_overlap": "TOP (L_overlap only)",
+    "scratch_own": "No (ALSO's inputs)",
+    "also_own": "ALSO (own inputs)",
 }
 
 
@@ -187,6 +207,8 @@ class Scale:
     #: the rows of Tables 1-3 and the probe (scratch first, the reference) and of Table 4
     #: (the reference first)
     inits: tuple[str, ...] = INITS
+    #: rows added to some experiments' (:data:`EXTRA_INITS`)
+    extra_inits: tuple[tuple[str, tuple[str, ...]], ...] = tuple(EXTRA_INITS.items())
     ablation_inits: tuple[str, ...] = ("top_overlap", "top")
     #: distinct pre-training runs per method: cell seed ``s`` fine-tunes the encoder pre-trained
     #: with seed ``s % pretrain_seeds`` (1: one encoder per method for every cell)
