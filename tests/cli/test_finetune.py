@@ -132,7 +132,8 @@ def test_finetune_without_a_test_split_fails_before_training(tmp_path, monkeypat
     from topmos.data.writers.kitti import write_kitti_sequence
 
     for i in range(3):
-        write_kitti_sequence(synth(n_scans=2, keyframe_every=1, seed=i), tmp_path / "k", i)
+        # 6 scans: one window of cpu-small's 6 inputs, so the split is what fails
+        write_kitti_sequence(synth(n_scans=6, keyframe_every=1, seed=i), tmp_path / "k", i)
     monkeypatch.setattr(
         "topmos.pipelines.finetune.fit_mos",
         lambda *a, **k: (_ for _ in ()).throw(AssertionError("training started")),

@@ -20,7 +20,7 @@ from topmos.data.readers import DatasetError
 from topmos.data.registry import open_dataset
 from topmos.data.sample import SampleBuilder
 from topmos.data.scan import Sequence
-from topmos.io import ProgressArg, atomic_write
+from topmos.io import ProgressArg, atomic_write, check_output_dir
 from topmos.viz.overlap import plot_overlap_bev
 
 
@@ -89,6 +89,7 @@ def run_preprocess(
     see :func:`topmos.data.overlap.preprocess.preprocess`)."""
     if shard >= num_shards:
         raise ConfigError(f"shard {shard} must be < num_shards {num_shards}")
+    check_output_dir(out, "cache folder")  # an unusable --out fails before the data are read
     sequences = data.sequences()
     lengths = {s.name: len(s) for s in sequences}
     short = config.window.too_few_scans(lengths)
