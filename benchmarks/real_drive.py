@@ -254,6 +254,13 @@ def plot_trajectory(files: list[Path], P: np.ndarray, R0: np.ndarray, path: Path
 
 
 # -- overlap -------------------------------------------------------------------------------------
+def paper_budget() -> int | None:
+    """The ``paper`` pre-processing profile's sample budget per keyframe (``max_samples``)."""
+    from topmos.config import build
+
+    return build("preprocess", "paper").max_samples
+
+
 def quality_args(args: argparse.Namespace) -> argparse.Namespace:
     """The namespace benchmarks/pretext_quality.py's train / evaluate read."""
     return argparse.Namespace(
@@ -282,7 +289,9 @@ def real_parts(args: argparse.Namespace, out: Path) -> tuple[Any, Any, Any]:
     """(drive, first part, last part): the drive with the poses of the poses stage."""
     from topmos.data.readers.custom import CustomDataset
 
-    ds = CustomDataset(args.scans, poses=out / "poses.txt", ego_box="kitti")
+    ds = CustomDataset(
+        args.scans, poses=out / "poses.txt", ego_box="kitti", beam_divergence=args.beam_divergence
+    )
     seq = ds.sequence(args.scans.name)
     window = window_of(args)
     need = window.scans_needed
@@ -328,7 +337,7 @@ def stage_overlap(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     rep = preprocess(
         [first, last],
         cache,
-        PreprocessConfig(window=window),
+        PreprocessConfig(window=window, max_samples=args.max_samples),
         workers=args.workers,
         progress=False,
     )
@@ -370,7 +379,13 @@ def synthetic_streets(args: argparse.Namespace, window: Any, tmp: Path) -> dict[
         for i in range(args.synthetic_streets)
     ]
     cache = tmp / "cache_synthetic"
-    preprocess(seqs, cache, PreprocessConfig(window=window), workers=args.workers, progress=False)
+    preprocess(
+        seqs,
+        cache,
+        PreprocessConfig(window=window, max_samples=args.max_samples),
+        workers=args.workers,
+        progress=False,
+    )
     return {"train": seqs, "cache": OverlapCache(cache)}
 
 
@@ -610,6 +625,13 @@ def main() -> None:
     p.add_argument("--n-input", type=int, default=2, help="input scans of pre-training")
     p.add_argument("--n-adjacent", type=int, default=2, help="past and future adjacent scans")
     p.add_argument("--extent", type=float, default=40.0, help="crop: +-extent m in x, y")
+    p.add_argument("--beam-divergence", type=float, default=0.002, help="rad (HDL-64E: 0.002)")
+    p.add_argument(
+        "--max-samples",
+        type=lambda v: None if v == "none" else int(v),
+        default=paper_budget(),
+        help="stored overlap samples per keyframe (default: the paper profile's; none: all)",
+    )
     p.add_argument("--train-keyframes", type=int, default=8, help="keyframes of the first part")
     p.add_argument("--held-keyframes", type=int, default=4, help="keyframes of the last part")
     p.add_argument("--steps", type=int, default=300)
