@@ -402,7 +402,7 @@ def stage_pretrain(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     rows: dict[str, Any] = {}
     t0 = time.perf_counter()
     module, labels, sec, cfg = train(qa, "top", args.seed, real)
-    score, lab, occ = evaluate("top", module, cfg, real, qa)
+    score, lab, occ = evaluate("top", module, cfg, real, qa)[:3]  # (+ confusion counts)
     prior = class_prior(labels, lab, occ)
     rows["real"] = {"score": score, "s_per_step": sec, "seconds": time.perf_counter() - t0}
     rows["trivial"] = {k: prior[k] for k in score}
@@ -412,7 +412,7 @@ def stage_pretrain(args: argparse.Namespace, out: Path) -> dict[str, Any]:
     syn = synthetic_streets(args, cfg.data.window, out)
     syn_sec = time.perf_counter() - t0
     module_s, labels_s, sec_s, cfg_s = train(qa, "top", args.seed, syn)
-    score_s, lab_s, _ = evaluate("top", module_s, cfg_s, real, qa)
+    score_s, lab_s = evaluate("top", module_s, cfg_s, real, qa)[:2]
     assert np.array_equal(lab_s, lab)  # the same held-out targets for both encoders
     rows["synthetic"] = {
         "score": score_s,
