@@ -287,3 +287,16 @@ def test_pretraining_seeds_follow_the_cell_seed(tmp_path: Path) -> None:
     # the same test scans for every seed and init
     evs = [s for s in plan if s.kind == "evaluate"]
     assert {s.params["sample_seed"] for s in evs} == {0} and "last" in evs[0].params["metrics"]
+
+
+def test_the_report_reads_only_the_records_of_stages_the_store_prunes(tmp_path: Path) -> None:
+    """The report depends on every stage, but of a fine-tuning, pre-training or data stage it
+    reads only the record: with no declared need it would want their pruned files, and a run
+    resumed from a store would redo every finished fine-tuning."""
+    plan, _ = build_plan(ReproduceOptions(expand(["all"]), CPU, tmp_path))
+    for name, stage in plan.stages.items():
+        want = plan.needs.get(("report", name))
+        if stage.kind in ("evaluate", "cdf", "qualitative", "report"):
+            assert want is None, name  # every file (all kept by the store)
+        else:
+            assert want == set(), name

@@ -554,6 +554,11 @@ class Planner:
                 cost=self.s.costs.report if self.s.costs.report is not None else 30.0,
             )
         )
+        # the report reads the files of the evaluation, cdf and qualitative stages; of the others
+        # only their records, so a stage restored from a store without its files stays done
+        for name, stage in self.plan.stages.items():
+            if stage.kind not in ("evaluate", "cdf", "qualitative", "report"):
+                self.plan.need("report", name, set())
         return "report"
 
 

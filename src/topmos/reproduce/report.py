@@ -614,7 +614,8 @@ def pretrain_section(res: Results, figdir: Path) -> tuple[str, dict, list[Path]]
     curves, rows, stats = {}, [], {}
     for role in sorted(r for r in ctx.inputs if r.startswith("pretrain/")):
         rec = ctx.record(role)
-        variant = role.rsplit("/", 1)[-1]
+        parts = role.split("/")  # pretrain/nus/<variant>[/p<seed>]
+        variant = parts[2] if len(parts) < 4 else f"{parts[2]} {parts[3]}"
         info = rec["info"]
         c = info.get("loss_curve", {})
         if c.get("step"):
